@@ -1,0 +1,12 @@
+"""The ``umereg`` command line.
+
+Each sub-command lives in its own module and registers itself on ``app``; this package
+only imports them. Bad input ends in a one-line error and a non-zero exit code.
+"""
+
+from umereg.cli.app import app, main  # noqa: F401
+
+# sub-commands (one import per module; each module adds its command to ``app``)
+from umereg.cli import register_cmd  # noqa: E402,F401
+from umereg.cli import demo_cmd  # noqa: E402,F401
+from umereg.cli import bench_cmd  # noqa: E402,F401

@@ -1,0 +1,91 @@
+"""``umereg register SOURCE TARGET``: register two point-cloud files."""
+
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from umereg.cli.app import app, fail
+from umereg.config import PRESETS
+from umereg.errors import UmeregError
+
+
+def _format_matrix(T: np.ndarray) -> str:
+    return "\n".join("  ".join(f"{v: .6f}" for v in row) for row in T)
+
+
+@app.command("register")
+def register_command(
+    source: Path = typer.Argument(..., help="source cloud (moved into the target frame)"),
+    target: Path = typer.Argument(..., help="target cloud"),
+    preset: str = typer.Option("outdoor", help=f"one of: {', '.join(PRESETS)}"),
+    weights: Optional[Path] = typer.Option(None, help="learned coloring weights (.pt); default: the packaged ones"),
+    coloring: Optional[str] = typer.Option(None, help="auto | learned | geometric"),
+    seed: int = typer.Option(0, help="random seed (results are deterministic for a seed)"),
+    threads: int = typer.Option(0, help="CPU threads, 0 = all"),
+    as_json: bool = typer.Option(False, "--json", help="print exactly one JSON object on stdout"),
+    out_aligned: Optional[Path] = typer.Option(None, help="write the source, moved into the target frame, as PLY"),
+    out_transform: Optional[Path] = typer.Option(None, help="write T_target_source (.json, or .txt KITTI 3x4)"),
+) -> None:
+    """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame)."""
+    import umereg
+    from umereg.config import preset as make_preset
+    from umereg.geometry import transform_points
+    from umereg.io import read_points, write_ply, write_transform
+
+    err = Console(stderr=True)
+    try:
+        cfg = make_preset(preset).with_overrides(
+            seed=seed,
+            n_threads=threads,
+            **{"coloring.weights": str(weights) if weights else None, "coloring.kind": coloring},
+        )
+        if weights is not None and not weights.is_file():
+            raise umereg.InputError(f"weights file not found: {weights}")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            src = read_points(source)
+            tgt = read_points(target)
+            result = umereg.register(src, tgt, config=cfg)
+        for w in caught:
+            err.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
+        if out_aligned is not None:
+            write_ply(out_aligned, transform_points(result.T_target_source, src))
+            cfg.save(out_aligned.with_suffix(".config.json"))
+        if out_transform is not None:
+            write_transform(out_transform, result.T_target_source, score=result.score, confidence=result.confidence)
+            cfg.save(out_transform.with_suffix(".config.json"))
+    except UmeregError as exc:
+        raise fail(str(exc))
+    except MemoryError:
+        raise fail("out of memory: try fewer keypoints (e.g. a smaller --preset) or a coarser cloud")
+
+    if as_json:
+        sys.stdout.write(json.dumps({"source": str(source), "target": str(target), **result.to_dict()}) + "\n")
+        return
+    out = Console()
+    out.print(f"[bold]T_target_source[/] ({source.name} -> {target.name}):")
+    out.print(_format_matrix(result.T_target_source), highlight=False)
+    table = Table(show_header=True, header_style="bold")
+    table.add_column("score")
+    table.add_column("confidence")
+    table.add_column("fitness")
+    table.add_column("hypotheses")
+    table.add_column("time (s)")
+    table.add_row(
+        f"{result.score:.4g}", f"{result.confidence:.2f}", f"{result.fitness:.2f}",
+        str(result.n_hypotheses), f"{result.timings.get('total', float('nan')):.2f}",
+    )
+    out.print(table)
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items() if k not in ("total",))
+    out.print(f"[dim]stages (s): {stages}[/]", highlight=False)
+    if result.confidence < 0.3:
+        out.print("[yellow]low confidence: the best hypotheses disagree; the result may be wrong[/]")

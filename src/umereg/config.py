@@ -1,0 +1,216 @@
+"""Typed configuration of the registration pipeline and its presets.
+
+One small pydantic model per stage; ``RegistrationConfig`` composes them. Every length
+is in metres. Presets:
+
+* ``outdoor`` — the reference implementation's KITTI hyper-parameters (method.md §1):
+  rho 0.3 m, R 5 m (<= 750 neighbours), 10 000 keypoints, 2500 hypotheses, sigma 1.5 m,
+  selection voxels 0.6 / 0.3 m, ICP 0.2 m at 0.3 m.
+* ``indoor`` — depth fragments (3DMatch-like rooms). rho = 2.5 cm is the reference's
+  3DMatch voxel; every other length is the outdoor one scaled by rho / 0.3 m (= 1/12), so
+  the neighbourhood holds the same number of voxels across (R 0.42 m, sigma 0.125 m).
+  Fragments hold fewer voxels, so 5000 keypoints, and 5000 hypotheses as the reference
+  uses for low-overlap sets.
+* ``object`` — scanned objects 0.1-0.5 m across (the Stanford bunny is 0.15 m). rho 3 mm
+  gives ~50 voxels across a 15 cm object; lengths scaled by rho / 0.3 m as above
+  (R 5 cm); 3000 keypoints and hypotheses.
+
+Overrides: ``RegistrationConfig.with_overrides(n_keypoints=5000, **{"selection.sigma": 1.0})``
+takes a field name that is unique across stages, or ``stage.field`` / ``stage__field``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from umereg.errors import InputError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class SEMConfig(_Section):
+    """Sampling Equalizer Module: surface reconstruction + uniform resampling per scan.
+
+    ``method``: ``auto`` = ``range_image`` when the cloud is a spinning-LiDAR scan (a ring
+    field is given, or the beams show in the scan order or the elevations), else ``mls``;
+    ``voxel`` = plain voxel grid (the "no SEM" ablation); ``none`` = points unchanged.
+    Lengths named ``*_rho`` are multiples of ``voxel_size`` so that the presets scale them.
+    See docs/sem.md for how each default was chosen.
+    """
+
+    method: Literal["auto", "range_image", "poisson", "mls", "voxel", "none"] = "auto"
+    voxel_size: float = Field(0.3, gt=0, description="rho: one output point per voxel, snapped to its centre")
+    sample_spacing: float = Field(0.5, gt=0, le=1.0, description="surface sample lattice spacing, in rho")
+    # range image
+    min_range: float = Field(1.0, ge=0, description="range_image: points nearer the sensor (m) are kept raw, not meshed")
+    max_edge_rho: float = Field(20.0, gt=0, description="range_image: longest triangle edge, in rho (6 m outdoor)")
+    max_azimuth_gap: float = Field(4.0, gt=0, description="range_image: longest azimuth gap bridged, in nominal steps")
+    max_row_gap: float = Field(2.5, gt=0, description="range_image: largest elevation step of a cross-beam edge, in beam spacings")
+    steep_incidence_deg: float = Field(
+        12.0, gt=0, lt=90, description="range_image: edges seen at a larger angle to the line of sight are plain surface")
+    min_incidence_deg: float = Field(
+        1.0, ge=0, lt=90, description="range_image: edges at a smaller angle to the line of sight are always cut")
+    consistency: float = Field(
+        0.35, gt=0, description="range_image: tolerated misprediction of a steep range step, share of the step")
+    range_noise: float = Field(0.01, ge=0, description="range_image: relative range noise allowed in that prediction")
+    # unorganised
+    mls_radius_rho: float = Field(2.0, gt=0, description="mls: neighbourhood radius of the local plane fit, in rho")
+    mls_max_offset: float = Field(
+        0.5, gt=0, le=1.0, description="mls: largest tangential offset of a projection from the weighted centroid, in radii")
+    mls_planarity: float = Field(
+        0.1, gt=0, le=1 / 3, description="mls: largest smallest-eigenvalue share of the neighbourhood covariance")
+    poisson_depth: int = Field(0, ge=0, le=12, description="poisson: octree depth, 0 = from extent / rho (at most 10)")
+    trim_rho: float = Field(10.0, gt=0, description="poisson: mesh parts farther than this from a raw point are cut, in rho")
+
+
+class ColoringConfig(_Section):
+    """Per-point transformation-invariant features ("coloring")."""
+
+    kind: Literal["auto", "learned", "geometric"] = "auto"
+    weights: str | None = Field(None, description="path of learned weights; None = the packaged ones")
+    device: str = Field("cpu", description="torch device for the learned coloring")
+    geometric_scales: tuple[float, ...] = Field(
+        (0.9, 1.5, 2.4, 3.6), description="neighbourhood radii (m) of the geometric coloring"
+    )
+
+
+class KeypointConfig(_Section):
+    n_keypoints: int = Field(10_000, gt=0, description="random SEM points per cloud (same count both sides)")
+
+
+class DescriptorConfig(_Section):
+    """Local UME descriptors H_k = [sum f, sum f p^T] / normaliser over the R-ball."""
+
+    radius: float = Field(5.0, gt=0, description="neighbourhood radius R (m)")
+    max_nn: int = Field(750, gt=0, description="neighbour cap; a seeded random subset above it")
+    min_nn: int = Field(30, ge=4, description="keypoints with fewer neighbours are dropped")
+    rank_tol: float = Field(1e-6, gt=0, description="drop H whose 4th singular value / 1st is below this")
+
+
+class MatchingConfig(_Section):
+    method: Literal["nn_softmax", "hungarian", "mutual_nn"] = "nn_softmax"
+    n_hypotheses: int = Field(2500, gt=0, description="matches turned into RTUME hypotheses")
+    temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
+    chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
+
+
+class SelectionConfig(_Section):
+    """PC-FCHT: feature-correlation score of every hypothesis, argmax."""
+
+    source_voxel: float = Field(0.6, gt=0)
+    target_voxel: float = Field(0.3, gt=0)
+    n_points: int = Field(10_000, gt=0, description="points per cloud used for scoring")
+    k: int = Field(20, gt=0, description="target neighbours per transformed source point")
+    sigma: float = Field(1.5, gt=0, description="Cauchy kernel scale (m)")
+    variation_k: int = Field(49, gt=0, description="neighbours for the local feature-variation weight")
+    coarse_points: int = Field(
+        2000, gt=0, description="source points for the fast field-based scoring of all hypotheses"
+    )
+    refine_top: int = Field(10, gt=0, description="hypotheses rescored exactly with all n_points")
+    agree_rre_deg: float = Field(5.0, gt=0, description="hypotheses within this and agree_rte_m of the winner agree")
+    agree_rte_m: float = Field(2.0, gt=0)
+
+
+class RefinementConfig(_Section):
+    method: Literal["icp", "none"] = "icp"
+    max_correspondence: float = Field(0.2, gt=0, description="ICP max correspondence distance (m)")
+    max_iterations: int = Field(200, gt=0)
+    voxel_size: float = Field(0.3, gt=0, description="raw scans are voxelised at this size for ICP")
+
+
+class RegistrationConfig(_Section):
+    preset: str = "outdoor"
+    seed: int = 0
+    n_threads: int = Field(0, ge=0, description="0 = all cores")
+    min_points: int = Field(100, gt=0, description="fewer SEM points than this is an error")
+    sem: SEMConfig = SEMConfig()
+    coloring: ColoringConfig = ColoringConfig()
+    keypoints: KeypointConfig = KeypointConfig()
+    descriptor: DescriptorConfig = DescriptorConfig()
+    matching: MatchingConfig = MatchingConfig()
+    selection: SelectionConfig = SelectionConfig()
+    refinement: RefinementConfig = RefinementConfig()
+
+    # ------------------------------------------------------------------ overrides
+    def with_overrides(self, **overrides: Any) -> "RegistrationConfig":
+        """A copy with fields replaced; unknown or invalid values raise InputError."""
+        data = self.model_dump()
+        sections = {name for name, f in type(self).model_fields.items() if isinstance(data[name], dict)}
+        for key, value in overrides.items():
+            if value is None:
+                continue
+            path = key.replace("__", ".").split(".")
+            if len(path) == 1 and path[0] not in data:
+                owners = [s for s in sections if path[0] in data[s]]
+                if len(owners) != 1:
+                    hint = "unknown option" if not owners else f"ambiguous, say one of {[f'{o}.{path[0]}' for o in owners]}"
+                    raise InputError(f"override {key!r}: {hint}")
+                path = [owners[0], path[0]]
+            node = data
+            for part in path[:-1]:
+                if part not in node or not isinstance(node[part], dict):
+                    raise InputError(f"override {key!r}: unknown option")
+                node = node[part]
+            if path[-1] not in node:
+                raise InputError(f"override {key!r}: unknown option")
+            node[path[-1]] = value
+        try:
+            return type(self).model_validate(data)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"])
+            raise InputError(f"invalid option {loc}: {first['msg']}") from None
+
+    def to_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), indent=2)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json() + "\n")
+
+
+def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
+    """Outdoor reference with every length scaled by rho / 0.3 m."""
+    s = rho / 0.3
+    base = RegistrationConfig()
+    return base.with_overrides(
+        **{
+            "sem.voxel_size": rho,
+            "descriptor.radius": 5.0 * s,
+            "selection.source_voxel": 0.6 * s,
+            "selection.target_voxel": 0.3 * s,
+            "selection.sigma": 1.5 * s,
+            "selection.agree_rte_m": 2.0 * s,
+            "refinement.max_correspondence": 0.2 * s,
+            "refinement.voxel_size": rho,
+            "coloring.geometric_scales": tuple(r * s for r in base.coloring.geometric_scales),
+            **counts,
+        }
+    )
+
+
+PRESETS: dict[str, str] = {
+    "outdoor": "LiDAR scans (KITTI / nuScenes-like): the reference's KITTI settings",
+    "indoor": "depth fragments of rooms (3DMatch-like): rho 2.5 cm, lengths scaled by 1/12",
+    "object": "scanned objects 0.1-0.5 m across: rho 3 mm, lengths scaled by 1/100",
+}
+
+
+def preset(name: str) -> RegistrationConfig:
+    """The named preset (see the module docstring for how each was chosen)."""
+    if name == "outdoor":
+        return RegistrationConfig(preset="outdoor")
+    if name == "indoor":
+        return _scaled(
+            0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50
+        )
+    if name == "object":
+        return _scaled(
+            0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50
+        )
+    raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

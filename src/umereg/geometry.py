@@ -1,0 +1,318 @@
+"""Geometry helpers: SE(3), voxel grids and neighbourhood search.
+
+Conventions: points are (N, 3) float arrays in metres; a 4x4 ``T_b_a`` maps points from
+frame ``a`` into frame ``b`` (x_b = R x_a + t).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import napf
+import numpy as np
+
+# --------------------------------------------------------------------------- SE(3)
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Stack rotation(s) (..., 3, 3) and translation(s) (..., 3) into (..., 4, 4)."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transform(s) (..., 4, 4) without a general matrix inverse."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    return make_T(Rt, -np.einsum("...ij,...j->...i", Rt, t))
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to (N, 3) points (keeps the input dtype)."""
+    T = np.asarray(T)
+    p = np.asarray(points)
+    R = T[:3, :3].astype(p.dtype if p.dtype.kind == "f" else np.float64)
+    t = T[:3, 3].astype(R.dtype)
+    return p @ R.T + t
+
+
+def translation_T(t: np.ndarray) -> np.ndarray:
+    """4x4 pure translation."""
+    return make_T(np.eye(3), np.asarray(t, dtype=np.float64))
+
+
+def rotation_z(angle_deg: float) -> np.ndarray:
+    """3x3 rotation about +z (yaw) by ``angle_deg`` degrees."""
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def axis_angle_to_R(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rodrigues' formula."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)
+
+
+def random_rotation(rng: np.random.Generator, angle_deg: float | None = None) -> np.ndarray:
+    """A random 3x3 rotation: uniform on SO(3), or about a random axis by ``angle_deg``."""
+    if angle_deg is None:
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+    return axis_angle_to_R(rng.normal(size=3), np.deg2rad(angle_deg))
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Single-angle magnitude arccos((tr R - 1) / 2) in degrees, for (..., 3, 3).
+
+    Evaluated as 2 arcsin(||R - I||_F / (2 sqrt 2)), well conditioned near zero.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    chord = np.linalg.norm(R - np.eye(3), axis=(-2, -1)) / (2.0 * np.sqrt(2.0))
+    return np.degrees(2.0 * np.arcsin(np.clip(chord, 0.0, 1.0)))
+
+
+def project_to_SO3(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each (..., 3, 3) matrix."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(U.shape[:-1])
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+# --------------------------------------------------------------------------- voxel grid
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float, origin: np.ndarray | None = None) -> np.ndarray:
+    """Integer voxel indices (N, 3) int64 of ``floor((p - origin) / voxel_size)``."""
+    origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    return np.floor((np.asarray(points, dtype=np.float64) - origin) / voxel_size).astype(np.int64)
+
+
+def voxel_downsample(
+    points: np.ndarray,
+    voxel_size: float,
+    *,
+    snap_to_centre: bool = False,
+    seed: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Keep one point per ``voxel_size`` voxel.
+
+    The kept point is the first one in input order, or a seeded random one when ``seed`` is
+    given. With ``snap_to_centre`` the kept point is replaced by its voxel's centre (the
+    SEM's "one point per rho-voxel snapped to the voxel centre").
+
+    Returns ``(points_out (V, 3), index (V,))``; ``index`` points into the input rows of the
+    kept points (so attributes can follow). Output order is sorted by voxel key, so it is
+    deterministic.
+    """
+    points = np.asarray(points)
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    n = len(points)
+    if n == 0:
+        return points[:0].copy(), np.zeros(0, dtype=np.int64)
+    order = np.arange(n) if seed is None else np.random.default_rng(seed).permutation(n)
+    keys = voxel_keys(points[order], voxel_size)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    if np.prod(dims.astype(np.float64)) < 2**62:
+        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+        _, first = np.unique(flat, return_index=True)
+    else:  # pragma: no cover - enormous extents
+        _, first = np.unique(keys, axis=0, return_index=True)
+    index = order[first]
+    if snap_to_centre:
+        k = voxel_keys(points[index], voxel_size)
+        out = (k.astype(np.float64) + 0.5) * voxel_size
+        out = out.astype(points.dtype if points.dtype.kind == "f" else np.float64)
+    else:
+        out = points[index].copy()
+    return out, index
+
+
+# --------------------------------------------------------------------------- kd-tree
+
+
+class KDTree:
+    """Thin wrapper over napf's kd-tree (float64, squared-L2) with a fixed thread count."""
+
+    def __init__(self, points: np.ndarray, n_threads: int = 0):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        if len(self.points) == 0:
+            raise ValueError("cannot build a kd-tree on an empty cloud")
+        self.n_threads = n_threads or nb.config.NUMBA_NUM_THREADS
+        self._tree = napf.KDT(self.points, metric=2, nthread=self.n_threads)
+
+    def knn(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """k nearest neighbours: ``(distances (Q, k) float64 in metres, indices (Q, k) int64)``."""
+        q = np.ascontiguousarray(queries, dtype=np.float64)
+        k = int(min(k, len(self.points)))
+        if len(q) == 0:
+            return np.zeros((0, k)), np.zeros((0, k), dtype=np.int64)
+        d2, idx = self._tree.knn_search(q, k, nthread=self.n_threads)
+        return np.sqrt(np.asarray(d2)), np.asarray(idx).astype(np.int64)
+
+    def nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest neighbour: ``(distance (Q,), index (Q,))``."""
+        d, i = self.knn(queries, 1)
+        return d[:, 0], i[:, 0]
+
+
+# --------------------------------------------------------------------------- radius search
+
+
+@nb.njit(cache=True, inline="always")
+def _mix64(x: np.uint64) -> np.uint64:
+    # splitmix64 finaliser: a fast, well-mixed hash for deterministic random subsets
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+@nb.njit(cache=True)
+def _build_cell_index(cells: np.ndarray):
+    # cells: (N,) int64 cell key per point -> (sorted unique keys, start, count, order)
+    order = np.argsort(cells, kind="mergesort")
+    sc = cells[order]
+    n = len(sc)
+    n_unique = 1
+    for i in range(1, n):
+        if sc[i] != sc[i - 1]:
+            n_unique += 1
+    keys = np.empty(n_unique, np.int64)
+    start = np.empty(n_unique, np.int64)
+    count = np.zeros(n_unique, np.int64)
+    u = 0
+    keys[0] = sc[0]
+    start[0] = 0
+    for i in range(n):
+        if i > 0 and sc[i] != sc[i - 1]:
+            u += 1
+            keys[u] = sc[i]
+            start[u] = i
+        count[u] += 1
+    return keys, start, count, order
+
+
+@nb.njit(cache=True, parallel=True)
+def _radius_search(points, queries, radius, max_nn, seed, lo, dims, keys, start, count, order, out_idx, out_cnt):
+    r2 = radius * radius
+    nq = queries.shape[0]
+    for qi in nb.prange(nq):
+        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+        cx = np.int64(np.floor(qx / radius)) - lo[0]
+        cy = np.int64(np.floor(qy / radius)) - lo[1]
+        cz = np.int64(np.floor(qz / radius)) - lo[2]
+        # pass 1: count candidate points in the 27 cells
+        total = 0
+        for dx in range(-1, 2):
+            x = cx + dx
+            if x < 0 or x >= dims[0]:
+                continue
+            for dy in range(-1, 2):
+                y = cy + dy
+                if y < 0 or y >= dims[1]:
+                    continue
+                for dz in range(-1, 2):
+                    z = cz + dz
+                    if z < 0 or z >= dims[2]:
+                        continue
+                    key = (x * dims[1] + y) * dims[2] + z
+                    j = np.searchsorted(keys, key)
+                    if j < keys.shape[0] and keys[j] == key:
+                        total += count[j]
+        buf = np.empty(total, np.int64)
+        m = 0
+        for dx in range(-1, 2):
+            x = cx + dx
+            if x < 0 or x >= dims[0]:
+                continue
+            for dy in range(-1, 2):
+                y = cy + dy
+                if y < 0 or y >= dims[1]:
+                    continue
+                for dz in range(-1, 2):
+                    z = cz + dz
+                    if z < 0 or z >= dims[2]:
+                        continue
+                    key = (x * dims[1] + y) * dims[2] + z
+                    j = np.searchsorted(keys, key)
+                    if j < keys.shape[0] and keys[j] == key:
+                        for s in range(start[j], start[j] + count[j]):
+                            p = order[s]
+                            ddx = points[p, 0] - qx
+                            ddy = points[p, 1] - qy
+                            ddz = points[p, 2] - qz
+                            if ddx * ddx + ddy * ddy + ddz * ddz <= r2:
+                                buf[m] = p
+                                m += 1
+        if m <= max_nn:
+            # sort so the output does not depend on cell iteration order
+            sel = np.sort(buf[:m])
+            for s in range(m):
+                out_idx[qi, s] = sel[s]
+            out_cnt[qi] = m
+        else:
+            # deterministic random subset: keep the max_nn smallest hash(seed, query, point)
+            hk = np.empty(m, np.uint64)
+            base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi))
+            for s in range(m):
+                hk[s] = _mix64(base ^ np.uint64(buf[s]))
+            o = np.argsort(hk)
+            sel = np.sort(buf[:m][o[:max_nn]])
+            for s in range(max_nn):
+                out_idx[qi, s] = sel[s]
+            out_cnt[qi] = max_nn
+
+
+def radius_neighbours(
+    points: np.ndarray,
+    queries: np.ndarray,
+    radius: float,
+    max_nn: int,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """All points within ``radius`` of each query, capped at ``max_nn`` per query.
+
+    When a query has more than ``max_nn`` neighbours a seeded pseudo-random subset of
+    ``max_nn`` is kept (the reference's random subset), deterministic for ``seed`` and
+    independent of thread count.
+
+    Returns ``(index (Q, max_nn) int64, padded with -1; count (Q,) int64)``.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    queries = np.ascontiguousarray(queries, dtype=np.float64)
+    if radius <= 0 or max_nn <= 0:
+        raise ValueError("radius and max_nn must be positive")
+    nq = len(queries)
+    out_idx = np.full((nq, max_nn), -1, dtype=np.int64)
+    out_cnt = np.zeros(nq, dtype=np.int64)
+    if len(points) == 0 or nq == 0:
+        return out_idx, out_cnt
+    cell = np.floor(points / radius).astype(np.int64)
+    lo = cell.min(axis=0)
+    cell -= lo
+    dims = cell.max(axis=0) + 1
+    flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    keys, start, count, order = _build_cell_index(flat)
+    _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF,
+                   lo, dims, keys, start, count, order, out_idx, out_cnt)
+    return out_idx, out_cnt

@@ -1,0 +1,63 @@
+"""The result of one registration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class RegistrationResult:
+    """What ``umereg.register`` returns.
+
+    Attributes
+    ----------
+    T_target_source:
+        4x4 float64 rigid transform mapping source points into the target frame
+        (x_target = R x_source + t), after refinement.
+    T_target_source_coarse:
+        The selected RTUME hypothesis before refinement.
+    score:
+        PC-FCHT feature-correlation score of the selected hypothesis (higher is better;
+        comparable between hypotheses of one pair, not across pairs).
+    confidence:
+        In [0, 1]: the share of the ten best-scoring hypotheses that agree with the selected
+        one within (selection.agree_rre_deg, selection.agree_rte_m), i.e. (5 deg, 2 m) outdoors.
+        Wrong hypotheses scatter at random, so agreement means several independent
+        descriptor matches voted for the same answer: 1.0 = all ten agree; 0.1 = only the
+        winner. See docs/confidence.md for how it separates correct from failed pairs.
+    n_hypotheses:
+        Number of RTUME hypotheses scored.
+    timings:
+        Seconds per stage (``sem``, ``coloring``, ``keypoints``, ``descriptors``,
+        ``matching``, ``estimation``, ``selection``, ``refinement``, ``total``).
+    fitness:
+        Share of (voxelised) source points with a target point within
+        ``refinement.max_correspondence`` after the final transform.
+    info:
+        Extra diagnostics (counts of points per stage, coloring used, ...).
+    """
+
+    T_target_source: np.ndarray
+    T_target_source_coarse: np.ndarray
+    score: float
+    confidence: float
+    n_hypotheses: int
+    timings: dict[str, float] = field(default_factory=dict)
+    fitness: float = float("nan")
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (the CLI's ``--json`` object)."""
+        return {
+            "transform": np.asarray(self.T_target_source, dtype=float).tolist(),
+            "transform_coarse": np.asarray(self.T_target_source_coarse, dtype=float).tolist(),
+            "score": float(self.score),
+            "confidence": float(self.confidence),
+            "fitness": float(self.fitness),
+            "n_hypotheses": int(self.n_hypotheses),
+            "timings": {k: float(v) for k, v in self.timings.items()},
+            "info": self.info,
+        }

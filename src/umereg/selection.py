@@ -1,0 +1,263 @@
+"""PC-FCHT hypothesis selection: score every hypothesis by feature correlation (method.md §1.8).
+
+    S(T) = (1 / N_s) sum_p sum_{q in k-NN(T p) in target} kappa(||T p - q||) f~(p) . f~(q)
+    kappa(d) = 1 / (1 + (d / sigma)^2)
+
+f~ = w(p) (f(p) - mu): features centred by their mean over both clouds and multiplied by
+the local feature variation w(p) = mean over its ``variation_k`` nearest neighbours of
+||f(p) - f(q)||. Source points: SEM points voxelised at ``source_voxel``; target points
+at ``target_voxel``; each cut at random to ``n_points``.
+
+On the CPU exact k-NN queries for n_hypotheses x n_points points dominate (25 M queries,
+~60 s here), so scoring runs coarse-to-fine. Coarse: the kernel sum is precomputed once
+as a field F on the cells (size ``target_voxel``) within one cell of the target points,
+and every hypothesis is scored on ``coarse_points`` source points by one hash lookup each
+(points farther from the target surface score 0). Fine: the best ``refine_top`` are
+rescored exactly as above with all ``n_points``; the selection is the argmax of that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from umereg.config import SelectionConfig
+from umereg.geometry import KDTree, voxel_downsample
+from umereg.metrics import rre_deg, rte
+
+
+@nb.njit(cache=True, parallel=True)
+def _kernel_correlation(dist, idx, f_src, f_tgt, n_per_hyp, sigma, out):
+    # dist/idx: (H * n, k) k-NN of the transformed source points; f_src: (n, M); out: (H,)
+    n_h = out.shape[0]
+    k = dist.shape[1]
+    M = f_src.shape[1]
+    inv_s2 = 1.0 / (sigma * sigma)
+    for h in nb.prange(n_h):
+        total = 0.0
+        for i in range(n_per_hyp):
+            row = h * n_per_hyp + i
+            acc = 0.0
+            for j in range(k):
+                q = idx[row, j]
+                dot = 0.0
+                for m in range(M):
+                    dot += f_src[i, m] * f_tgt[q, m]
+                d = dist[row, j]
+                acc += dot / (1.0 + d * d * inv_s2)
+            total += acc
+        out[h] = total / n_per_hyp
+
+
+@nb.njit(cache=True)
+def _hash_slot(key, mask):
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    return np.int64((h >> np.uint64(20)) & np.uint64(mask))
+
+
+@nb.njit(cache=True)
+def _build_hash(keys):
+    size = 1
+    while size < 2 * len(keys):
+        size *= 2
+    table_keys = np.full(size, -1, np.int64)
+    table_vals = np.zeros(size, np.int64)
+    mask = size - 1
+    for i in range(len(keys)):
+        s = _hash_slot(keys[i], mask)
+        while table_keys[s] != -1:
+            s = (s + 1) & mask
+        table_keys[s] = keys[i]
+        table_vals[s] = i
+    return table_keys, table_vals
+
+
+@nb.njit(cache=True, parallel=True)
+def _field_correlation(R, t, points, f_src, table_keys, table_vals, field, cell, lo, dims, out):
+    # score of each hypothesis: mean_p f~(p) . F(cell(R p + t)); cells off the field score 0
+    n = points.shape[0]
+    M = f_src.shape[1]
+    mask = table_keys.shape[0] - 1
+    for h in nb.prange(R.shape[0]):
+        total = 0.0
+        for i in range(n):
+            x = R[h, 0, 0] * points[i, 0] + R[h, 0, 1] * points[i, 1] + R[h, 0, 2] * points[i, 2] + t[h, 0]
+            y = R[h, 1, 0] * points[i, 0] + R[h, 1, 1] * points[i, 1] + R[h, 1, 2] * points[i, 2] + t[h, 1]
+            z = R[h, 2, 0] * points[i, 0] + R[h, 2, 1] * points[i, 1] + R[h, 2, 2] * points[i, 2] + t[h, 2]
+            cx = np.int64(np.floor(x / cell)) - lo[0]
+            cy = np.int64(np.floor(y / cell)) - lo[1]
+            cz = np.int64(np.floor(z / cell)) - lo[2]
+            if cx < 0 or cy < 0 or cz < 0 or cx >= dims[0] or cy >= dims[1] or cz >= dims[2]:
+                continue
+            key = (cx * dims[1] + cy) * dims[2] + cz
+            s = _hash_slot(key, mask)
+            while table_keys[s] != -1 and table_keys[s] != key:
+                s = (s + 1) & mask
+            if table_keys[s] == key:
+                j = table_vals[s]
+                dot = 0.0
+                for m in range(M):
+                    dot += f_src[i, m] * field[j, m]
+                total += dot
+        out[h] = total / n
+
+
+@nb.njit(cache=True, parallel=True)
+def _kernel_field(dist, idx, features, sigma, out):
+    inv_s2 = 1.0 / (sigma * sigma)
+    for c in nb.prange(dist.shape[0]):
+        for j in range(dist.shape[1]):
+            w = 1.0 / (1.0 + dist[c, j] * dist[c, j] * inv_s2)
+            q = idx[c, j]
+            for m in range(features.shape[1]):
+                out[c, m] += w * features[q, m]
+
+
+@nb.njit(cache=True, parallel=True)
+def _mean_feature_distance(idx, features, out):
+    for i in nb.prange(idx.shape[0]):
+        acc = 0.0
+        for j in range(idx.shape[1]):
+            q = idx[i, j]
+            d2 = 0.0
+            for m in range(features.shape[1]):
+                d = features[i, m] - features[q, m]
+                d2 += d * d
+            acc += np.sqrt(d2)
+        out[i] = acc / idx.shape[1]
+
+
+def local_variation_weights(points: np.ndarray, features: np.ndarray, k: int) -> np.ndarray:
+    """w(p) = mean over the k nearest neighbours (excluding p) of ||f(p) - f(q)||."""
+    tree = KDTree(points)
+    _, nn = tree.knn(points, min(k + 1, len(points)))
+    nn = nn[:, 1:]
+    if nn.shape[1] == 0:
+        return np.ones(len(points))
+    out = np.zeros(len(points))
+    _mean_feature_distance(np.ascontiguousarray(nn), np.ascontiguousarray(features, dtype=np.float64), out)
+    return out
+
+
+@dataclass
+class SelectionResult:
+    best: int  # index into the hypotheses
+    scores: np.ndarray  # (H,) fine score for the refined ones, coarse score elsewhere
+    refined: np.ndarray  # indices of the hypotheses that got the fine score, best first
+    confidence: float
+
+
+class FeatureCorrelationScorer:
+    """Prepared PC-FCHT scorer for one pair (target tree and weighted features built once)."""
+
+    def __init__(
+        self,
+        source_points: np.ndarray,
+        source_features: np.ndarray,
+        target_points: np.ndarray,
+        target_features: np.ndarray,
+        config: SelectionConfig,
+        rng: np.random.Generator,
+    ):
+        self.config = config
+        src, si = voxel_downsample(source_points, config.source_voxel, seed=int(rng.integers(2**31)))
+        tgt, ti = voxel_downsample(target_points, config.target_voxel, seed=int(rng.integers(2**31)))
+        if len(si) > config.n_points:
+            keep = rng.choice(len(si), config.n_points, replace=False)
+            src, si = src[keep], si[keep]
+        if len(ti) > config.n_points:
+            keep = rng.choice(len(ti), config.n_points, replace=False)
+            tgt, ti = tgt[keep], ti[keep]
+        fs = np.asarray(source_features[si], dtype=np.float64)
+        ft = np.asarray(target_features[ti], dtype=np.float64)
+        mu = np.concatenate([fs, ft]).mean(axis=0)
+        ws = local_variation_weights(src, fs, config.variation_k)
+        wt = local_variation_weights(tgt, ft, config.variation_k)
+        self.source_points = src
+        self.source_features = (fs - mu) * ws[:, None]
+        self.target_features = (ft - mu) * wt[:, None]
+        self.target_tree = KDTree(tgt)
+        # a fixed random order, so the coarse subset is a prefix of the fine set
+        self.order = rng.permutation(len(src))
+        self._build_field(tgt)
+
+    def _build_field(self, tgt: np.ndarray) -> None:
+        """F(c) = sum over the k-NN q of cell centre c of kappa(||c - q||) f~(q), on the cells
+        within one cell of a target point (cell = target_voxel). Elsewhere F is taken as 0:
+        a point that far from the target surface contributes little and only noise."""
+        cfg = self.config
+        g = cfg.target_voxel
+        base = np.floor(tgt / g).astype(np.int64)
+        lo = base.min(axis=0) - 2
+        dims = base.max(axis=0) - lo + 3
+        rel = base - lo
+        key0 = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+        offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        key_offsets = (offsets[:, 0] * dims[1] + offsets[:, 1]) * dims[2] + offsets[:, 2]
+        keys = np.unique((key0[:, None] + key_offsets[None]).ravel())
+        cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], axis=1) + lo
+        k = min(cfg.k, len(self.target_features))
+        dist, idx = self.target_tree.knn((cells + 0.5) * g, k)
+        field = np.zeros((len(keys), self.target_features.shape[1]))
+        _kernel_field(dist, idx, self.target_features, float(cfg.sigma), field)
+        self.field = field.astype(np.float32)
+        self.field_table = _build_hash(keys)
+        self.field_lo, self.field_dims = lo, dims
+
+    def score_field(self, R: np.ndarray, t: np.ndarray, n_points: int | None = None) -> np.ndarray:
+        """Fast approximate scores (H,) from the precomputed field (one hash lookup per point)."""
+        n = len(self.order) if n_points is None else min(n_points, len(self.order))
+        sel = self.order[:n]
+        out = np.zeros(len(R))
+        _field_correlation(
+            np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
+            np.ascontiguousarray(self.source_points[sel]),
+            np.ascontiguousarray(self.source_features[sel], dtype=np.float32),
+            *self.field_table, self.field, float(self.config.target_voxel), self.field_lo, self.field_dims, out,
+        )
+        return out
+
+    def score(self, R: np.ndarray, t: np.ndarray, n_points: int | None = None) -> np.ndarray:
+        """Scores (H,) of hypotheses (R (H,3,3), t (H,3)) on the first ``n_points`` source points."""
+        n = len(self.order) if n_points is None else min(n_points, len(self.order))
+        sel = self.order[:n]
+        p = self.source_points[sel]
+        f = np.ascontiguousarray(self.source_features[sel])
+        k = min(self.config.k, len(self.target_features))
+        out = np.zeros(len(R))
+        # chunk hypotheses so the k-NN buffers stay near 2M queries
+        step = max(1, 2_000_000 // max(n, 1))
+        for a in range(0, len(R), step):
+            Rc, tc = R[a : a + step], t[a : a + step]
+            moved = (np.einsum("hij,nj->hni", Rc, p) + tc[:, None, :]).reshape(-1, 3)
+            dist, idx = self.target_tree.knn(moved, k)
+            part = np.zeros(len(Rc))
+            _kernel_correlation(dist, idx, f, self.target_features, n, float(self.config.sigma), part)
+            out[a : a + step] = part
+        return out
+
+
+def agreement(R: np.ndarray, t: np.ndarray, best: int, candidates: np.ndarray, rre_max: float, rte_max: float) -> float:
+    """Share of ``candidates`` whose hypothesis is within (rre_max, rte_max) of hypothesis ``best``."""
+    if len(candidates) == 0:
+        return 0.0
+    e_r = rre_deg(R[candidates], R[best][None])
+    e_t = rte(t[candidates], t[best][None])
+    return float(np.mean((e_r <= rre_max) & (e_t <= rte_max)))
+
+
+def select(scorer: FeatureCorrelationScorer, R: np.ndarray, t: np.ndarray) -> SelectionResult:
+    """Coarse-to-fine PC-FCHT argmax and its agreement-based confidence."""
+    cfg = scorer.config
+    if len(R) == 0:
+        raise ValueError("no hypotheses to select from")
+    scores = scorer.score_field(R, t, cfg.coarse_points)
+    top = np.argsort(-scores, kind="stable")[: cfg.refine_top]
+    scores[top] = scorer.score(R[top], t[top])
+    fine = scores[top]
+    ranked = top[np.argsort(-fine, kind="stable")]
+    best = int(ranked[0])
+    confidence = agreement(R, t, best, ranked[:10], cfg.agree_rre_deg, cfg.agree_rte_m)
+    return SelectionResult(best=best, scores=scores, refined=ranked, confidence=confidence)

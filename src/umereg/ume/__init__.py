@@ -1,0 +1,1 @@
+"""Universal Manifold Embedding: local descriptors and the Grassmann distance."""

@@ -1,0 +1,81 @@
+"""SE(3) helpers, voxel grid and radius neighbourhoods."""
+
+import numpy as np
+
+from umereg.geometry import (
+    KDTree, invert_T, make_T, project_to_SO3, radius_neighbours, random_rotation, rotation_angle_deg,
+    rotation_z, transform_points, voxel_downsample,
+)
+
+
+def test_se3_roundtrip():
+    rng = np.random.default_rng(0)
+    T = make_T(random_rotation(rng), rng.normal(size=3))
+    np.testing.assert_allclose(invert_T(T) @ T, np.eye(4), atol=1e-12)
+    p = rng.normal(size=(10, 3))
+    np.testing.assert_allclose(transform_points(invert_T(T), transform_points(T, p)), p, atol=1e-12)
+    assert abs(rotation_angle_deg(rotation_z(77.0)) - 77.0) < 1e-9
+    assert abs(rotation_angle_deg(random_rotation(rng, 135.0)) - 135.0) < 1e-9
+    R = project_to_SO3(random_rotation(rng) + 1e-3 * rng.normal(size=(3, 3)))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) > 0
+
+
+def test_voxel_downsample_one_per_voxel_and_snapping():
+    rng = np.random.default_rng(1)
+    p = rng.uniform(0, 3, size=(5000, 3))
+    out, idx = voxel_downsample(p, 0.5)
+    keys = np.floor(p / 0.5).astype(int)
+    assert len(out) == len(np.unique(keys, axis=0)) == 216
+    np.testing.assert_array_equal(out, p[idx])
+    snapped, idx2 = voxel_downsample(p, 0.5, snap_to_centre=True, seed=3)
+    np.testing.assert_allclose((snapped / 0.5 - 0.5) % 1.0, 0.0, atol=1e-9)
+    # seeded choice is deterministic and differs from the unseeded one
+    again, idx3 = voxel_downsample(p, 0.5, seed=3)
+    np.testing.assert_array_equal(idx2, idx3)
+
+
+def test_voxel_downsample_far_from_origin_keeps_precision():
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0, 10, size=(1000, 3)) + [4.5e5, 5.5e6, 100.0]
+    out, idx = voxel_downsample(p, 0.3)
+    np.testing.assert_array_equal(out, p[idx])
+    snapped, _ = voxel_downsample(p, 0.3, snap_to_centre=True)
+    assert np.all(np.abs(snapped - (np.floor(snapped / 0.3) + 0.5) * 0.3) < 1e-6)
+
+
+def test_radius_neighbours_against_brute_force():
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-5, 5, size=(3000, 3))
+    q = rng.uniform(-6, 6, size=(200, 3))
+    idx, cnt = radius_neighbours(p, q, 1.3, max_nn=10_000)
+    d = np.linalg.norm(q[:, None] - p[None], axis=2)
+    for i in range(len(q)):
+        expect = np.where(d[i] <= 1.3)[0]
+        assert cnt[i] == len(expect)
+        np.testing.assert_array_equal(np.sort(idx[i, : cnt[i]]), expect)
+        assert np.all(idx[i, cnt[i] :] == -1)
+
+
+def test_radius_neighbours_capped_random_subset_is_seeded():
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-1, 1, size=(5000, 3))
+    q = np.zeros((3, 3))
+    a, ca = radius_neighbours(p, q, 1.0, max_nn=100, seed=7)
+    b, cb = radius_neighbours(p, q, 1.0, max_nn=100, seed=7)
+    c, _ = radius_neighbours(p, q, 1.0, max_nn=100, seed=8)
+    np.testing.assert_array_equal(a, b)
+    assert (ca == 100).all()
+    assert not np.array_equal(a, c)
+    assert np.all(np.linalg.norm(p[a[0]], axis=1) <= 1.0)
+    # the subset is spread over the ball, not the nearest 100
+    assert np.linalg.norm(p[a[0]], axis=1).max() > 0.8
+
+
+def test_kdtree_knn():
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(500, 3))
+    d, i = KDTree(p).knn(p[:10], 3)
+    assert (i[:, 0] == np.arange(10)).all() and np.allclose(d[:, 0], 0)
+    brute = np.sort(np.linalg.norm(p[:10, None] - p[None], axis=2), axis=1)[:, :3]
+    np.testing.assert_allclose(d, brute, atol=1e-9)
