@@ -119,7 +119,11 @@ class SelectionConfig(_Section):
 
 class RefinementConfig(_Section):
     method: Literal["icp", "none"] = "icp"
-    max_correspondence: float = Field(0.2, gt=0, description="ICP max correspondence distance (m)")
+    max_correspondence: float = Field(0.2, gt=0, description="ICP max correspondence distance (m), final stage")
+    coarse_correspondences: tuple[float, ...] = Field(
+        (1.5, 0.6),
+        description="wider ICP stages run first (m); () = the reference's single 0.2 m stage",
+    )
     max_iterations: int = Field(200, gt=0)
     voxel_size: float = Field(0.3, gt=0, description="raw scans are voxelised at this size for ICP")
 
@@ -187,6 +191,7 @@ def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
             "selection.sigma": 1.5 * s,
             "selection.agree_rte_m": 2.0 * s,
             "refinement.max_correspondence": 0.2 * s,
+            "refinement.coarse_correspondences": tuple(d * s for d in base.refinement.coarse_correspondences),
             "refinement.voxel_size": rho,
             "coloring.geometric_scales": tuple(r * s for r in base.coloring.geometric_scales),
             **counts,

@@ -1,7 +1,9 @@
 """ICP refinement of the selected hypothesis (method.md §1.9).
 
 Point-to-point ICP as the reference (max correspondence 0.2 m, up to 200 iterations, on
-the raw scans voxelised at 0.3 m), through small_gicp's C++ implementation.
+the raw scans voxelised at 0.3 m), through small_gicp's C++ implementation. By default two
+wider stages (1.5 m, then 0.6 m) run first, so that a hypothesis a few degrees / metres
+off still converges; ``coarse_correspondences=()`` gives the reference's single stage.
 """
 
 from __future__ import annotations
@@ -26,19 +28,24 @@ def refine(
         return T0.copy()
     src, _ = voxel_downsample(source_points, config.voxel_size)
     tgt, _ = voxel_downsample(target_points, config.voxel_size)
-    result = small_gicp.align(
-        np.ascontiguousarray(tgt, dtype=np.float64),
-        np.ascontiguousarray(src, dtype=np.float64),
-        T0,
-        registration_type="ICP",
-        downsampling_resolution=config.voxel_size,
-        max_correspondence_distance=config.max_correspondence,
-        max_iterations=config.max_iterations,
-        num_threads=max(1, n_threads),
-    )
-    T = np.asarray(result.T_target_source, dtype=np.float64)
-    if not np.all(np.isfinite(T)):
-        return T0.copy()
+    tgt = np.ascontiguousarray(tgt, dtype=np.float64)
+    src = np.ascontiguousarray(src, dtype=np.float64)
+    T = T0.copy()
+    stages = [d for d in config.coarse_correspondences if d > config.max_correspondence]
+    for distance in [*stages, config.max_correspondence]:
+        result = small_gicp.align(
+            tgt,
+            src,
+            T,
+            registration_type="ICP",
+            downsampling_resolution=config.voxel_size,
+            max_correspondence_distance=distance,
+            max_iterations=config.max_iterations,
+            num_threads=max(1, n_threads),
+        )
+        T_new = np.asarray(result.T_target_source, dtype=np.float64)
+        if np.all(np.isfinite(T_new)):
+            T = T_new
     return T
 
 

@@ -10,3 +10,5 @@ from umereg.cli.app import app, main  # noqa: F401
 from umereg.cli import register_cmd  # noqa: E402,F401
 from umereg.cli import demo_cmd  # noqa: E402,F401
 from umereg.cli import bench_cmd  # noqa: E402,F401
+from umereg.cli import sem_cmd  # noqa: E402,F401
+from umereg.cli import simulate_cmd  # noqa: E402,F401

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import traceback
 
 import typer
 from rich.console import Console
@@ -29,7 +31,36 @@ def fail(message: str, code: int = 2) -> "typer.Exit":
 def main() -> None:
     """Console-script entry point: run the app, turn UmeregError into a one-line error."""
     try:
-        app()
+        app(standalone_mode=True)
     except UmeregError as exc:  # raised outside a command's own handler
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("[bold red]error:[/] interrupted")
+        sys.exit(130)
+    except Exception as exc:  # a bug: still one line unless asked for the traceback
+        if os.environ.get("UMEREG_DEBUG"):
+            traceback.print_exc()
+        err_console.print(
+            f"[bold red]error:[/] internal error ({type(exc).__name__}: {exc}); "
+            "please report it, with UMEREG_DEBUG=1 for the traceback",
+            highlight=False,
+            soft_wrap=True,
+        )
+        sys.exit(3)
+
+
+def parse_overrides(items: list[str] | None) -> dict:
+    """``["selection.sigma=1.0", "sem.method=voxel"]`` -> dict, values parsed as JSON when they parse."""
+    import json
+
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise UmeregError(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value
+    return out

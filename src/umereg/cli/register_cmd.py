@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from umereg.cli.app import app, fail
+from umereg.cli.app import app, fail, parse_overrides
 from umereg.config import PRESETS
 from umereg.errors import UmeregError
 
@@ -34,6 +34,7 @@ def register_command(
     as_json: bool = typer.Option(False, "--json", help="print exactly one JSON object on stdout"),
     out_aligned: Optional[Path] = typer.Option(None, help="write the source, moved into the target frame, as PLY"),
     out_transform: Optional[Path] = typer.Option(None, help="write T_target_source (.json, or .txt KITTI 3x4)"),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help="override any config field, e.g. --set selection.sigma=1.0"),
 ) -> None:
     """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame)."""
     import umereg
@@ -47,6 +48,7 @@ def register_command(
             seed=seed,
             n_threads=threads,
             **{"coloring.weights": str(weights) if weights else None, "coloring.kind": coloring},
+            **parse_overrides(set_),
         )
         if weights is not None and not weights.is_file():
             raise umereg.InputError(f"weights file not found: {weights}")

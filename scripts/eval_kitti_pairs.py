@@ -1,0 +1,119 @@
+"""Accuracy and per-stage timings on the 21 real KITTI pairs of ../shared/data/kitti.
+
+    .venv/bin/python scripts/eval_kitti_pairs.py --out runs/kitti21 [--yaw-trials 1] [--coloring geometric]
+
+Each pair is registered as given and, per yaw trial, with a random yaw in [30, 180] deg
+applied to the source (GT adjusted). Writes results.jsonl, summary.json and config.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import umereg
+from umereg.config import preset
+from umereg.geometry import invert_T, make_T, rotation_z, transform_points
+from umereg.io import read_points
+from umereg.metrics import KITTI_5DEG_2M, NORMAL_PRECISION, STRICT_PRECISION, registration_errors, registration_recall
+
+
+def load_pairs(root: Path):
+    pairs = []
+    for line in (root / "pairs.txt").read_text().splitlines():
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        seq, src, tgt = parts[0], parts[1], parts[2]
+        T = np.eye(4)
+        T[:3, :4] = np.array([float(v) for v in parts[5:17]]).reshape(3, 4)
+        pairs.append((seq, src, tgt, T))
+    return pairs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared/data/kitti")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--yaw-trials", type=int, default=1)
+    ap.add_argument("--coloring", default="geometric")
+    ap.add_argument("--weights", default=None)
+    ap.add_argument("--limit", type=int, default=0)
+    ap.add_argument("--set", nargs="*", default=[], help="extra overrides key=value (JSON values)")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    overrides = {"coloring.kind": args.coloring, "coloring.weights": args.weights}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        try:
+            overrides[k] = json.loads(v)
+        except json.JSONDecodeError:
+            overrides[k] = v
+    cfg = preset("outdoor").with_overrides(**overrides)
+    cfg.save(args.out / "config.json")
+    pipeline = umereg.Pipeline(cfg)
+    rng = np.random.default_rng(2024)
+    pairs = load_pairs(args.root)
+    if args.limit:
+        pairs = pairs[: args.limit]
+    scans = {}
+    rows = []
+    with open(args.out / "results.jsonl", "w") as fh:
+        for seq, src, tgt, T_gt in pairs:
+            for trial in range(1 + args.yaw_trials):
+                yaw = 0.0 if trial == 0 else float(rng.uniform(30, 180) * rng.choice([-1, 1]))
+                for f in (src, tgt):
+                    if f not in scans:
+                        scans[f] = read_points(args.root / f"sequences/{seq}/velodyne/{f}.bin")
+                R_yaw = make_T(rotation_z(yaw), np.zeros(3))
+                source = transform_points(R_yaw, scans[src])
+                T = T_gt @ invert_T(R_yaw)
+                t0 = time.perf_counter()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    res = pipeline.register(source, scans[tgt])
+                wall = time.perf_counter() - t0
+                rre, rte = registration_errors(res.T_target_source, T)
+                rre_c, rte_c = registration_errors(res.T_target_source_coarse, T)
+                row = dict(seq=seq, src=src, tgt=tgt, yaw=yaw, rre=float(rre), rte=float(rte), rre_coarse=float(rre_c),
+                           rte_coarse=float(rte_c), confidence=res.confidence, score=res.score, fitness=res.fitness,
+                           time_s=wall, timings=res.timings, info=res.info)
+                rows.append(row)
+                fh.write(json.dumps(row) + "\n")
+                fh.flush()
+                print(f"{src}->{tgt} yaw {yaw:7.1f}: RRE {rre:7.3f} RTE {rte:7.3f} (coarse {rre_c:6.2f}/{rte_c:6.2f}) "
+                      f"conf {res.confidence:.2f} {wall:.1f}s", flush=True)
+    summary = {}
+    for name, sel in (("as_given", [r for r in rows if r["yaw"] == 0]), ("yawed", [r for r in rows if r["yaw"] != 0]), ("all", rows)):
+        if not sel:
+            continue
+        rre = np.array([r["rre"] for r in sel])
+        rte = np.array([r["rte"] for r in sel])
+        rre_c = np.array([r["rre_coarse"] for r in sel])
+        rte_c = np.array([r["rte_coarse"] for r in sel])
+        summary[name] = dict(
+            n_pairs=len(sel),
+            rr_normal=registration_recall(rre, rte, *NORMAL_PRECISION),
+            rr_strict=registration_recall(rre, rte, *STRICT_PRECISION),
+            rr_5deg_2m=registration_recall(rre, rte, *KITTI_5DEG_2M),
+            rr_normal_coarse=registration_recall(rre_c, rte_c, *NORMAL_PRECISION),
+            rr_5deg_2m_coarse=registration_recall(rre_c, rte_c, *KITTI_5DEG_2M),
+            mrre=float(rre.mean()), mrte=float(rte.mean()),
+            median_time_s=float(np.median([r["time_s"] for r in sel])),
+            median_stage_s={k: float(np.median([r["timings"][k] for r in sel])) for k in sel[0]["timings"]},
+        )
+    summary["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    summary["command"] = " ".join(sys.argv)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()
