@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from umereg.geometry import radius_neighbours
+from umereg.geometry import radius_neighbours, voxel_downsample
 
 N_PER_SCALE = 8
 
@@ -65,11 +65,18 @@ def _covariances(points, idx, cnt, cov):
 
 
 def shape_features(points: np.ndarray, radius: float, max_nn: int = 64, seed: int = 0) -> np.ndarray:
-    """The 8 eigenvalue features of each point's ``radius``-neighbourhood, (N, 8) float64."""
+    """The 8 eigenvalue features of each point's ``radius``-neighbourhood, (N, 8) float64.
+
+    The neighbourhood is taken from the cloud voxelised at radius / 6 (about 100 support
+    points per full disc): the covariance of a ball barely changes, the search gets ~4x
+    cheaper at the largest scales.
+    """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    idx, cnt = radius_neighbours(points, points, radius, max_nn, seed)
+    support, _ = voxel_downsample(points, radius / 6.0)
+    support = np.ascontiguousarray(support)
+    idx, cnt = radius_neighbours(support, points, radius, max_nn, seed)
     cov = np.zeros((len(points), 3, 3))
-    _covariances(points, idx, cnt, cov)
+    _covariances(support, idx, cnt, cov)
     lam = np.linalg.eigvalsh(cov)[:, ::-1].clip(min=0.0)  # l1 >= l2 >= l3
     l1, l2, l3 = lam[:, 0], lam[:, 1], lam[:, 2]
     total = lam.sum(axis=1)
