@@ -98,6 +98,7 @@ class MatchingConfig(_Section):
     n_hypotheses: int = Field(2500, gt=0, description="matches turned into RTUME hypotheses")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="GEMM precision of the nearest-neighbour search")
 
 
 class SelectionConfig(_Section):

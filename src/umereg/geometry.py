@@ -265,22 +265,24 @@ def _radius_search(points, queries, radius, max_nn, seed, lo, dims, keys, start,
                                 buf[m] = p
                                 m += 1
         if m <= max_nn:
-            # sort so the output does not depend on cell iteration order
-            sel = np.sort(buf[:m])
+            # cells are visited in a fixed order, so the output order is deterministic
             for s in range(m):
-                out_idx[qi, s] = sel[s]
+                out_idx[qi, s] = buf[s]
             out_cnt[qi] = m
         else:
-            # deterministic random subset: keep the max_nn smallest hash(seed, query, point)
+            # deterministic random subset: keep the max_nn smallest hash(seed, query, point),
+            # found by one O(m) partition instead of a sort
             hk = np.empty(m, np.uint64)
             base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi))
             for s in range(m):
                 hk[s] = _mix64(base ^ np.uint64(buf[s]))
-            o = np.argsort(hk)
-            sel = np.sort(buf[:m][o[:max_nn]])
-            for s in range(max_nn):
-                out_idx[qi, s] = sel[s]
-            out_cnt[qi] = max_nn
+            threshold = np.partition(hk.copy(), max_nn - 1)[max_nn - 1]
+            c = 0
+            for s in range(m):
+                if hk[s] <= threshold and c < max_nn:
+                    out_idx[qi, c] = buf[s]
+                    c += 1
+            out_cnt[qi] = c
 
 
 def radius_neighbours(

@@ -32,6 +32,7 @@ def match(
     n: int = 2500,
     temperature: float = 0.05,
     chunk_size: int = 2048,
+    precision: str = "fp32",
     rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Matches between descriptor sets given as projection vectors.
@@ -48,7 +49,7 @@ def match(
         d = D[rows, cols]
         order = np.argsort(d, kind="stable")[:n]
         return rows[order], cols[order], d[order]
-    row_arg, row_d, col_arg, _ = dpf_nearest(v_source, v_target, chunk_size)
+    row_arg, row_d, col_arg, _ = dpf_nearest(v_source, v_target, chunk_size, precision)
     if method == "nn_softmax":
         pick = sample_softmax(row_d, n, temperature, rng)
         return pick.astype(np.int64), row_arg[pick], row_d[pick]

@@ -55,14 +55,18 @@ def _threads(n: int):
 
 
 class _Timer:
+    """Wall-clock seconds per stage, and CPU seconds (all threads) for load-independent comparisons."""
+
     def __init__(self) -> None:
         self.timings: dict[str, float] = {}
+        self.cpu_times: dict[str, float] = {}
 
     @contextmanager
     def stage(self, name: str):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         yield
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        self.cpu_times[name] = self.cpu_times.get(name, 0.0) + time.process_time() - c0
 
 
 def check_count(points: np.ndarray, name: str, min_points: int) -> None:
@@ -159,7 +163,7 @@ class Pipeline:
                 if m.method == "hungarian" and len(v_s) * len(v_t) > 25_000_000:
                     warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=2)
                 i_s, i_t, d_pf = match(v_s, v_t, method=m.method, n=m.n_hypotheses, temperature=m.temperature,
-                                       chunk_size=m.chunk_size, rng=rng)
+                                       chunk_size=m.chunk_size, precision=m.precision, rng=rng)
                 if len(i_s) == 0:
                     raise DegenerateInputError("no descriptor matches: nothing to hypothesise from")
             with timer.stage("estimation"):
@@ -176,6 +180,7 @@ class Pipeline:
         compose = lambda T: translation_T(c_t) @ T @ translation_T(-c_s)  # noqa: E731
         timer.timings["total"] = time.perf_counter() - t_start
         info["match_dpf_median"] = float(np.median(d_pf))
+        info["cpu_times"] = timer.cpu_times
         return RegistrationResult(
             T_target_source=compose(T_local),
             T_target_source_coarse=compose(T_local_coarse),

@@ -24,27 +24,34 @@ import numpy as np
 from umereg.geometry import radius_neighbours
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, fastmath=False)
 def _ume_sums(points, features, centres, idx, cnt, out):
     M = features.shape[1]
     for k in nb.prange(idx.shape[0]):
         n = cnt[k]
         cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
+        # contiguous accumulators over the feature axis vectorise well
+        a0 = np.zeros(M)
+        a1 = np.zeros(M)
+        a2 = np.zeros(M)
+        a3 = np.zeros(M)
         for j in range(n):
             p = idx[k, j]
             dx = points[p, 0] - cx
             dy = points[p, 1] - cy
             dz = points[p, 2] - cz
+            f = features[p]
             for m in range(M):
-                f = features[p, m]
-                out[k, m, 0] += f
-                out[k, m, 1] += f * dx
-                out[k, m, 2] += f * dy
-                out[k, m, 3] += f * dz
-        if n > 0:
-            for m in range(M):
-                for c in range(4):
-                    out[k, m, c] /= n
+                a0[m] += f[m]
+                a1[m] += f[m] * dx
+                a2[m] += f[m] * dy
+                a3[m] += f[m] * dz
+        scale = 1.0 / n if n > 0 else 0.0
+        for m in range(M):
+            out[k, m, 0] = a0[m] * scale
+            out[k, m, 1] = a1[m] * scale
+            out[k, m, 2] = a2[m] * scale
+            out[k, m, 3] = a3[m] * scale
 
 
 def ume_from_neighbourhoods(

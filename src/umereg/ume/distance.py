@@ -44,16 +44,22 @@ def dpf_matrix(v_source: np.ndarray, v_target: np.ndarray) -> np.ndarray:
 
 
 def dpf_nearest(
-    v_source: np.ndarray, v_target: np.ndarray, chunk_size: int = 2048
+    v_source: np.ndarray, v_target: np.ndarray, chunk_size: int = 2048, precision: str = "fp32"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Nearest neighbours both ways in d_pF, without storing the full matrix.
 
     Returns ``(row_index (Ks,), row_distance (Ks,), col_index (Kt,), col_distance (Kt,))``:
     for each source descriptor its d_pF-nearest target, and for each target its nearest
     source (for mutual-NN matching). Ties resolve to the lowest index.
+
+    ``precision="bf16"`` runs the GEMM in bfloat16 (several times faster on CPUs with
+    native bf16) to find the neighbours, then recomputes their distances in fp32.
     """
-    vs = torch.from_numpy(np.ascontiguousarray(v_source))
-    vt = torch.from_numpy(np.ascontiguousarray(v_target))
+    vs32 = torch.from_numpy(np.ascontiguousarray(v_source, dtype=np.float32))
+    vt32 = torch.from_numpy(np.ascontiguousarray(v_target, dtype=np.float32))
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"unknown precision {precision!r}")
+    vs, vt = (vs32, vt32) if precision == "fp32" else (vs32.bfloat16(), vt32.bfloat16())
     ks, kt = vs.shape[0], vt.shape[0]
     row_best = torch.empty(ks, dtype=vs.dtype)
     row_arg = torch.empty(ks, dtype=torch.int64)
@@ -69,5 +75,8 @@ def dpf_nearest(
         better = cbest > col_best
         col_best = torch.where(better, cbest, col_best)
         col_arg = torch.where(better, carg + start, col_arg)
+    if precision != "fp32":  # exact similarities of the chosen neighbours
+        row_best = (vs32 * vt32[row_arg]).sum(dim=1)
+        col_best = (vt32 * vs32[col_arg]).sum(dim=1)
     to_d = lambda s: torch.sqrt(torch.clamp(4.0 - s.double(), 0.0, 4.0)).numpy()  # noqa: E731
     return row_arg.numpy(), to_d(row_best), col_arg.numpy(), to_d(col_best)
