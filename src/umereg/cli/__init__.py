@@ -12,3 +12,4 @@ from umereg.cli import demo_cmd  # noqa: E402,F401
 from umereg.cli import bench_cmd  # noqa: E402,F401
 from umereg.cli import sem_cmd  # noqa: E402,F401
 from umereg.cli import simulate_cmd  # noqa: E402,F401
+from umereg.cli import train_cmd  # noqa: E402,F401

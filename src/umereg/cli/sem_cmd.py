@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 from umereg.cli.app import app, fail
@@ -37,7 +38,7 @@ def sem_command(
         cfg = _with(cfg, overrides)
         data = read_cloud(cloud)
         pts = data.points
-        finite = __import__("numpy").isfinite(pts).all(axis=1)
+        finite = np.isfinite(pts).all(axis=1)
         pts = pts[finite]
         ring = None if no_ring else data.attributes.get("ring")
         if ring is not None:
@@ -90,8 +91,6 @@ def _with(cfg, overrides: dict):
 
 
 def _write(path: Path, pts) -> None:
-    import numpy as np
-
     from umereg.errors import InputError
 
     suffix = path.suffix.lower()
