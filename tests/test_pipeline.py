@@ -40,8 +40,9 @@ def test_oracle_pipeline_registers_large_rotations(yaw):
 
 def test_geometric_coloring_registers_synthetic_pair():
     src, tgt, T_gt, _ = _scan_pair(120.0, seed=3)
+    # default SEM ("auto": MLS surface for these unorganised clouds)
     with pytest.warns(UserWarning, match="geometric"):
-        result = umereg.register(src, tgt, **FAST)
+        result = umereg.register(src, tgt, n_keypoints=2500)
     rre, rte = registration_errors(result.T_target_source, T_gt)
     assert rre <= 1.5 and rte <= 0.6, (rre, rte)
 

@@ -17,6 +17,7 @@ def register(
     *,
     config: RegistrationConfig | None = None,
     coloring: Coloring | tuple[Coloring, Coloring] | None = None,
+    progress=None,
     **overrides: Any,
 ) -> RegistrationResult:
     """Register ``source`` into ``target`` and return ``T_target_source`` with diagnostics.
@@ -25,9 +26,10 @@ def register(
     Open3D point clouds. ``preset``: ``"outdoor"`` (LiDAR), ``"indoor"`` (depth fragments)
     or ``"object"``. ``overrides``: any config field, e.g. ``n_keypoints=5000``,
     ``seed=1``, ``weights="model.pt"`` or ``**{"selection.sigma": 1.0}``.
-    ``config`` replaces the preset entirely; ``coloring`` replaces the configured one.
+    ``config`` replaces the preset entirely; ``coloring`` replaces the configured one;
+    ``progress`` is called with each stage's name as it starts.
     """
     cfg = config if config is not None else make_preset(preset)
     if overrides:
         cfg = cfg.with_overrides(**overrides)
-    return Pipeline(cfg, coloring=coloring).register(source, target)
+    return Pipeline(cfg, coloring=coloring).register(source, target, progress=progress)

@@ -49,7 +49,7 @@ def plot_top_down(path: Path, source_aligned: np.ndarray, target: np.ndarray, ti
 
 
 def run_demo(
-    *, yaw_deg: float = 120.0, distance_m: float = 10.0, seed: int = 7, coloring: str | None = None,
+    *, yaw_deg: float = 120.0, distance_m: float = 20.0, seed: int = 7, coloring: str | None = None,
     out_dir: Path = Path("demo_out"),
 ) -> dict:
     from umereg.io import write_ply
@@ -68,7 +68,9 @@ def run_demo(
     cfg = preset("outdoor").with_overrides(**{"coloring.kind": coloring})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = umereg.register(source[:, :3], target[:, :3], config=cfg)
+        with console.status("registering", spinner="dots") as status:
+            result = umereg.register(source[:, :3], target[:, :3], config=cfg,
+                                     progress=lambda stage: status.update(f"registering: {stage}"))
     for w in caught:
         console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
     rre, rte = registration_errors(result.T_target_source, T_gt)

@@ -57,12 +57,15 @@ def _threads(n: int):
 class _Timer:
     """Wall-clock seconds per stage, and CPU seconds (all threads) for load-independent comparisons."""
 
-    def __init__(self) -> None:
+    def __init__(self, progress=None) -> None:
         self.timings: dict[str, float] = {}
         self.cpu_times: dict[str, float] = {}
+        self.progress = progress
 
     @contextmanager
     def stage(self, name: str):
+        if self.progress is not None:
+            self.progress(name)
         t0, c0 = time.perf_counter(), time.process_time()
         yield
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
@@ -120,10 +123,13 @@ class Pipeline:
             raise ValueError(f"coloring {getattr(coloring, 'name', coloring)!r} returned non-finite features")
         return origin, local, features
 
-    def register(self, source: Any, target: Any) -> RegistrationResult:
-        """Register ``source`` into ``target`` (arrays, paths, or Open3D clouds)."""
+    def register(self, source: Any, target: Any, progress=None) -> RegistrationResult:
+        """Register ``source`` into ``target`` (arrays, paths, or Open3D clouds).
+
+        ``progress``: optional callable, called with each stage's name as it starts.
+        """
         cfg = self.config
-        timer = _Timer()
+        timer = _Timer(progress)
         t_start = time.perf_counter()
         rng = np.random.default_rng(cfg.seed)
         with timer.stage("io"):

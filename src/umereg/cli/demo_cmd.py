@@ -14,7 +14,7 @@ from umereg.errors import UmeregError
 @app.command("demo")
 def demo_command(
     yaw: float = typer.Option(120.0, help="relative yaw between the two scans (degrees)"),
-    distance: float = typer.Option(10.0, help="distance between the two sensor poses (m)"),
+    distance: float = typer.Option(20.0, help="distance between the two sensor poses (m)"),
     seed: int = typer.Option(7, help="world and sampling seed"),
     coloring: Optional[str] = typer.Option(None, help="auto | learned | geometric"),
     out: Path = typer.Option(Path("demo_out"), help="folder for the aligned pair (PLY, PNG) and the run's config"),

@@ -56,7 +56,10 @@ def register_command(
             warnings.simplefilter("always")
             src = read_points(source)
             tgt = read_points(target)
-            result = umereg.register(src, tgt, config=cfg)
+            with err.status("registering", spinner="dots") as status:
+                result = umereg.register(
+                    src, tgt, config=cfg, progress=lambda stage: status.update(f"registering: {stage}")
+                )
         for w in caught:
             err.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
         if out_aligned is not None:
