@@ -44,12 +44,14 @@ def bench_command(
     weights: Optional[Path] = typer.Option(None, help="umereg learned coloring weights (.pt)"),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="method option KEY=VALUE (repeatable), e.g. n_keypoints=5000"),
     seed: int = typer.Option(0, help="method seed"),
-    limit: Optional[int] = typer.Option(None, help="only the first N pairs"),
+    limit: Optional[int] = typer.Option(None, help="only the first N pairs (of the --every selection)"),
+    every: int = typer.Option(1, help="every K-th pair only (a stratified subset of lists sorted by bin)"),
     workers: int = typer.Option(1, help="parallel worker processes (each gets threads // workers)"),
     threads: int = typer.Option(0, help="total CPU threads, 0 = all cores"),
     poses: Optional[Path] = typer.Option(None, help="folder of SemanticKITTI poses XX.txt (when not under ROOT)"),
     lists: Optional[Path] = typer.Option(None, help="folder of benchmark lists (UMERegRobust .npy, 3DMatch gt_logs, ...)"),
     gt: str = typer.Option("list", help="KITTI lists: ground truth from the 'list' or recomputed from 'poses'"),
+    only_existing: bool = typer.Option(False, help="skip pairs whose scan files are missing"),
     restart: bool = typer.Option(False, help="discard the results already in --out"),
     no_plots: bool = typer.Option(False, "--no-plots", help="skip the PNG plots"),
     quiet: bool = typer.Option(False, help="no progress bar"),
@@ -60,7 +62,7 @@ def bench_command(
 
     err = Console(stderr=True)
     try:
-        pairs = open_benchmark(dataset, benchmark, root, poses, lists, gt)
+        pairs = open_benchmark(dataset, benchmark, root, poses, lists, gt, only_existing=only_existing)
         if len(pairs) == 0:
             raise InputError(f"benchmark {benchmark!r} holds no pairs")
         overrides = _parse_sets(set_)
@@ -71,7 +73,7 @@ def bench_command(
         options = {"preset": preset or ("indoor" if dataset == "3dmatch" else "outdoor"), "coloring": coloring,
                    "overrides": overrides, "seed": seed}
         info = {"kind": dataset, "benchmark": benchmark, "root": str(root) if root else None}
-        summary = run_benchmark(pairs, method, out, options, limit=limit, workers=workers, threads=threads or None,
+        summary = run_benchmark(pairs, method, out, options, limit=limit, every=every, workers=workers, threads=threads or None,
                                 dataset_kind=dataset, info=info, restart=restart, progress=not quiet,
                                 plots=not no_plots, console=err)
     except UmeregError as exc:
