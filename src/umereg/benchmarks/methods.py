@@ -1,0 +1,292 @@
+"""Registration methods the benchmark runner can call, pluggable by name.
+
+A method is a callable ``fn(source (N, 3), target (M, 3), options: dict) ->
+(T_target_source 4x4, extras: dict)``. ``options`` is what the method's ``resolve``
+returned for the user's options (saved as the run's ``config.json``) plus
+``n_threads`` (the threads this worker may use). ``extras`` may carry
+
+* ``T_coarse`` (4x4): the estimate before refinement (the runner reports its errors too);
+* ``correspondences``: ``(source_points (K, 3), target_points (K, 3))`` putative matches
+  in the input frames (the runner reports their inlier ratio under the ground truth);
+* any JSON-able diagnostics (scores, timings, counts).
+
+Register your own with ``register_method("name", fn, resolve=...)``. For
+``--workers > 1`` the function must be importable (a module-level function), because
+each worker process receives the method by pickling.
+
+Built in:
+
+* ``umereg`` — the UMERegRobust pipeline (``umereg.Pipeline``); options ``preset``,
+  ``coloring`` (auto | geometric | learned), ``overrides`` (config fields).
+* ``fpfh-ransac`` — FPFH + RANSAC + ICP with Open3D (``pip install 'umereg[open3d]'``).
+* ``identity`` — returns the identity (for tests and as a floor).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from umereg.errors import InputError
+
+MethodFn = Callable[[np.ndarray, np.ndarray, dict], tuple[np.ndarray, dict]]
+
+
+def _identity_resolve(options: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in options.items() if k != "n_threads"}
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    fn: MethodFn
+    resolve: Callable[[dict[str, Any]], dict[str, Any]] = _identity_resolve
+    description: str = ""
+
+    def __call__(self, source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> tuple[np.ndarray, dict]:
+        return self.fn(source, target, options)
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register_method(
+    name: str,
+    fn: MethodFn,
+    resolve: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    description: str = "",
+) -> Method:
+    """Add (or replace) a method in the registry and return it."""
+    m = Method(name, fn, resolve or _identity_resolve, description)
+    METHODS[name] = m
+    return m
+
+
+def get_method(name: str) -> Method:
+    if name not in METHODS:
+        raise InputError(f"unknown method {name!r}; available: {', '.join(sorted(METHODS))}")
+    return METHODS[name]
+
+
+# --------------------------------------------------------------------------- identity
+
+
+def _identity(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> tuple[np.ndarray, dict]:
+    return np.eye(4), {}
+
+
+# --------------------------------------------------------------------------- umereg
+
+
+def _umereg_resolve(options: dict[str, Any]) -> dict[str, Any]:
+    from umereg.config import preset as make_preset
+
+    cfg = make_preset(options.get("preset") or "outdoor")
+    over = dict(options.get("overrides") or {})
+    if options.get("coloring"):
+        over["coloring.kind"] = options["coloring"]
+    if "seed" in options and options["seed"] is not None:
+        over["seed"] = int(options["seed"])
+    over.pop("n_threads", None)
+    cfg = cfg.with_overrides(**over)
+    data = cfg.model_dump(mode="json")
+    data["n_threads"] = 0  # set per worker at run time; not part of the run's identity
+    return {"config": data}
+
+
+_PIPELINES: dict[str, Any] = {}
+
+
+def _umereg(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> tuple[np.ndarray, dict]:
+    import json
+    import warnings
+
+    from umereg.config import RegistrationConfig
+    from umereg.pipeline import Pipeline
+
+    cfg = RegistrationConfig.model_validate({**options["config"], "n_threads": int(options.get("n_threads", 0))})
+    key = cfg.to_json()
+    if key not in _PIPELINES:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _PIPELINES.clear()
+            _PIPELINES[key] = Pipeline(cfg)
+    res = _PIPELINES[key].register(source, target)
+    info = json.loads(json.dumps(res.info, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    extras = {
+        "T_coarse": np.asarray(res.T_target_source_coarse),
+        "score": float(res.score),
+        "confidence": float(res.confidence),
+        "fitness": float(res.fitness),
+        "n_hypotheses": int(res.n_hypotheses),
+        "timings": {k: float(v) for k, v in res.timings.items()},
+        "info": info,
+    }
+    return np.asarray(res.T_target_source, dtype=np.float64), extras
+
+
+# --------------------------------------------------------------------------- FPFH + RANSAC
+
+
+FPFH_DEFAULTS: dict[str, dict[str, Any]] = {
+    # lengths are multiples of the voxel: normals 2x, FPFH 5x, RANSAC inlier 2x; ICP 2x then 2/3x
+    "outdoor": {"voxel": 0.3},
+    "indoor": {"voxel": 0.05},
+    "object": {"voxel": 0.005},
+}
+
+
+@dataclass
+class FPFHParams:
+    voxel: float = 0.3
+    normal_radius: float | None = None  # default 2 x voxel
+    normal_max_nn: int = 30
+    feature_radius: float | None = None  # default 5 x voxel
+    feature_max_nn: int = 100
+    ransac_distance: float | None = None  # default 2 x voxel
+    ransac_n: int = 3
+    mutual_filter: bool = True
+    edge_length_check: float = 0.9
+    max_iterations: int = 4_000_000
+    confidence: float = 0.999
+    icp_distances: tuple[float, ...] | None = None  # default (2 x voxel, 2/3 x voxel)
+    icp_iterations: int = 100
+    inlier_ratio: bool | None = None  # report putative matches (costs two 33-D NN searches); default: indoor only
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def resolved(self) -> dict[str, Any]:
+        v = float(self.voxel)
+        return {
+            "voxel": v,
+            "normal_radius": float(self.normal_radius or 2 * v),
+            "normal_max_nn": int(self.normal_max_nn),
+            "feature_radius": float(self.feature_radius or 5 * v),
+            "feature_max_nn": int(self.feature_max_nn),
+            "ransac_distance": float(self.ransac_distance or 2 * v),
+            "ransac_n": int(self.ransac_n),
+            "mutual_filter": bool(self.mutual_filter),
+            "edge_length_check": float(self.edge_length_check),
+            "max_iterations": int(self.max_iterations),
+            "confidence": float(self.confidence),
+            "icp_distances": [float(x) for x in (self.icp_distances or (2 * v, 2 * v / 3))],
+            "icp_iterations": int(self.icp_iterations),
+            "inlier_ratio": bool(self.inlier_ratio),
+            "seed": int(self.seed),
+        }
+
+
+def _fpfh_resolve(options: dict[str, Any]) -> dict[str, Any]:
+    preset = options.get("preset") or "outdoor"
+    if preset not in FPFH_DEFAULTS:
+        raise InputError(f"fpfh-ransac: unknown preset {preset!r}; choose one of {', '.join(FPFH_DEFAULTS)}")
+    params = dict(FPFH_DEFAULTS[preset])
+    over = dict(options.get("overrides") or {})
+    known = set(FPFHParams.__dataclass_fields__) - {"extra"}
+    bad = [k for k in over if k not in known]
+    if bad:
+        raise InputError(f"fpfh-ransac: unknown option(s) {bad}; known: {', '.join(sorted(known))}")
+    params.update(over)
+    if "seed" in options and options["seed"] is not None:
+        params["seed"] = int(options["seed"])
+    if params.get("inlier_ratio") is None:
+        params["inlier_ratio"] = preset == "indoor"
+    if isinstance(params.get("icp_distances"), (int, float)):
+        params["icp_distances"] = (float(params["icp_distances"]),)
+    try:
+        return {"preset": preset, **FPFHParams(**params).resolved()}
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"fpfh-ransac: bad option ({exc})") from None
+
+
+def _open3d():
+    try:
+        import open3d as o3d
+    except ImportError as exc:
+        raise InputError(
+            f"the fpfh-ransac baseline needs Open3D: pip install 'umereg[open3d]' (import failed: {exc})"
+        ) from None
+    return o3d
+
+
+def _feature_nn(A: np.ndarray, B: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Index of each row of A's nearest row of B (L2), by chunked GEMM (33-D kd-trees are slow)."""
+    A32, B32 = np.asarray(A, np.float32), np.asarray(B, np.float32)
+    bb = np.einsum("ij,ij->i", B32, B32)
+    out = np.empty(len(A32), dtype=np.int64)
+    for a in range(0, len(A32), chunk):
+        d = bb[None, :] - 2.0 * (A32[a : a + chunk] @ B32.T)  # ||a||^2 is constant per row
+        out[a : a + chunk] = np.argmin(d, axis=1)
+    return out
+
+
+def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> tuple[np.ndarray, dict]:
+    from umereg.geometry import voxel_downsample
+
+    o3d = _open3d()
+    p = options
+    reg = o3d.pipelines.registration
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def prep(points: np.ndarray):
+        pts = voxel_downsample(points, p["voxel"])[0]
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p["normal_radius"], max_nn=p["normal_max_nn"]))
+        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=p["feature_radius"],
+                                                                               max_nn=p["feature_max_nn"]))
+        return pts, pc, f
+
+    ps, pcs, fs = prep(source)
+    pt, pct, ft = prep(target)
+    timings["features"] = time.perf_counter() - t0
+
+    corr = None
+    if p["inlier_ratio"]:  # putative mutual nearest neighbours in feature space
+        Fs, Ft = np.asarray(fs.data).T, np.asarray(ft.data).T
+        nn_st, nn_ts = _feature_nn(Fs, Ft), _feature_nn(Ft, Fs)
+        mutual = np.nonzero(nn_ts[nn_st] == np.arange(len(Fs)))[0]
+        corr = (ps[mutual], pt[nn_st[mutual]])
+        timings["matching"] = time.perf_counter() - t0 - timings["features"]
+
+    t1 = time.perf_counter()
+    if hasattr(o3d.utility, "random") and hasattr(o3d.utility.random, "seed"):
+        o3d.utility.random.seed(int(p["seed"]))
+    d = p["ransac_distance"]
+    res = reg.registration_ransac_based_on_feature_matching(
+        pcs, pct, fs, ft, p["mutual_filter"], d,
+        reg.TransformationEstimationPointToPoint(False), p["ransac_n"],
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(p["edge_length_check"]),
+         reg.CorrespondenceCheckerBasedOnDistance(d)],
+        reg.RANSACConvergenceCriteria(p["max_iterations"], p["confidence"]),
+    )
+    timings["ransac"] = time.perf_counter() - t1
+    T_coarse = np.asarray(res.transformation, dtype=np.float64).copy()
+    t2 = time.perf_counter()
+    T = T_coarse.copy()
+    for dist in p["icp_distances"]:
+        icp = reg.registration_icp(pcs, pct, dist, T, reg.TransformationEstimationPointToPoint(False),
+                                   reg.ICPConvergenceCriteria(max_iteration=p["icp_iterations"]))
+        T = np.asarray(icp.transformation, dtype=np.float64).copy()
+    timings["refinement"] = time.perf_counter() - t2
+    timings["total"] = time.perf_counter() - t0
+    extras = {
+        "T_coarse": T_coarse,
+        "ransac_fitness": float(res.fitness),
+        "ransac_inlier_rmse": float(res.inlier_rmse),
+        "fitness": float(icp.fitness) if p["icp_distances"] else float(res.fitness),
+        "n_points": [int(len(ps)), int(len(pt))],
+        "timings": timings,
+    }
+    if corr is not None:
+        extras["correspondences"] = corr
+    return T, extras
+
+
+register_method("identity", _identity, description="the identity transform (tests, floor)")
+register_method("umereg", _umereg, _umereg_resolve, description="UMERegRobust pipeline (umereg.Pipeline)")
+register_method("fpfh-ransac", _fpfh_ransac, _fpfh_resolve,
+                description="FPFH + RANSAC (mutual filter) + ICP via Open3D")
