@@ -1,0 +1,194 @@
+"""``umereg train``: loss goes down, checkpoint/resume is exact, log keys, config errors.
+
+The simulator is not needed: the pair cache is pre-filled with a tiny synthetic pair under
+the keys the trainer will look up, so every test runs on a few thousand voxels.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from umereg.errors import InputError
+from umereg.geometry import invert_T, make_T, rotation_z, transform_points, voxel_downsample
+from umereg.training.config import TrainConfig, load_train_config, parse_train_config
+from umereg.training.data import PairCache, TrainPair, pair_specs, spec_key, yaw_pair
+from umereg.training.train import TRAIN_LOG_KEYS, VAL_LOG_KEYS, Trainer
+from scenes import sample_scene
+
+
+def _tiny_pair(seed: int = 0) -> TrainPair:
+    rng = np.random.default_rng(seed)
+    T_ws = make_T(rotation_z(40), [2.0, 1.0, 0.0])
+    world_a = sample_scene(rng, 2500, extent=3.5, scene_seed=3)
+    world_b = sample_scene(rng, 2500, extent=3.5, scene_seed=3)
+    src, _ = voxel_downsample(transform_points(invert_T(T_ws), world_a), 0.3, snap_to_centre=True)
+    tgt, _ = voxel_downsample(world_b, 0.3, snap_to_centre=True)
+    return TrainPair(src.astype(np.float64), tgt.astype(np.float64), T_ws)
+
+
+def _config(tmp_path, **over) -> TrainConfig:
+    d = {
+        "name": "test",
+        "network": "resunet_small2_half",
+        "seed": 0,
+        "steps": 3,
+        "lr": 1e-3,
+        "checkpoint_every": 1,
+        "threads": 2,
+        "device": "cpu",
+        "data": {
+            "cache_dir": str(tmp_path / "cache"),
+            "world_seeds": [0],
+            "val_world_seeds": [900],
+            "n_pairs": 1,
+            "n_val_pairs": 1,
+            "reaugment": False,
+            "generate_in_background": False,
+        },
+        "validation": {"every": 0, "n_pairs": 1, "n_register": 0, "n_points": 200},
+        "loss": {"n_keypoints": 16, "min_nn": 30, "max_nn": 150, "n_positives": 64, "radius": 2.0,
+                 "negative_min_distance": 2.0},
+    }
+    for k, v in over.items():
+        node = d
+        parts = k.split(".")
+        for p in parts[:-1]:
+            node = node[p]
+        node[parts[-1]] = v
+    cfg = parse_train_config(d)
+    cache = PairCache(cfg.data.cache_dir)
+    pair = _tiny_pair()
+    for split, n in (("train", cfg.data.n_pairs), ("val", cfg.data.n_val_pairs)):
+        for spec in pair_specs(cfg.data, split, n, cfg.seed):
+            cache.save(spec_key(spec, cfg.data), pair)
+    return cfg
+
+
+def _quiet(msg):
+    pass
+
+
+def test_a_few_steps_reduce_the_loss(tmp_path):
+    import time
+
+    from umereg.training.losses import ume_losses
+    from umereg.training.train import _features
+
+    cfg = _config(tmp_path, steps=3, **{"loss.use_ume_losses": False})
+    tr = Trainer(cfg, tmp_path / "run", progress=False, log_fn=_quiet)
+    tr._t_session = time.time()
+    pair = _tiny_pair()
+
+    def loss_now():  # the loss of step 0's index set, with the current weights
+        with torch.no_grad():
+            f_s, f_t = _features(tr.model, [pair.src, pair.tgt], 0.3, tr.device, False)
+            rng = np.random.default_rng([cfg.seed, 0, 0, 0x1055])
+            return float(ume_losses(f_s, f_t, pair.src, pair.tgt, pair.T, tr.loss_cfg, rng, use_ume_losses=False)["total"])
+
+    recs = [tr.train_step() for _ in range(cfg.steps)]
+    assert all(np.isfinite(r["total"]) for r in recs)
+    assert loss_now() < recs[0]["total"] - 0.01, (recs[0]["total"], [r["total"] for r in recs])
+
+
+def test_resume_gives_the_same_next_step_loss(tmp_path):
+    cfg = _config(tmp_path, steps=2)
+    # uninterrupted: 2 steps
+    a = Trainer(cfg, tmp_path / "a", progress=False, log_fn=_quiet)
+    a.run()
+    log_a = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    # interrupted after 1 step, then resumed to 2
+    cfg2 = cfg.model_copy(update={"steps": 1})
+    Trainer(cfg2, tmp_path / "b", progress=False, log_fn=_quiet).run()
+    assert (tmp_path / "b" / "last.pt").is_file()
+    with pytest.raises(InputError, match="--resume"):
+        Trainer(cfg2, tmp_path / "b", progress=False, log_fn=_quiet)
+    (tmp_path / "b" / "log.jsonl").write_text((tmp_path / "b" / "log.jsonl").read_text() + '{"kind": "train", "step": 7}\n')
+    Trainer(cfg, tmp_path / "b", resume=True, progress=False, log_fn=_quiet).run()
+    log_b = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    ta = [r for r in log_a if r["kind"] == "train"]
+    tb = [r for r in log_b if r["kind"] == "train"]
+    assert [r["step"] for r in tb] == [1, 2]  # the stale record of step 7 is dropped on resume
+    # step 1 is bitwise the same run; the resumed step 2 agrees to float32 reduction noise
+    # (~1e-6 relative: GEMM / index_add_ summation order in a fresh process)
+    assert ta[0]["total"] == tb[0]["total"]
+    for key in ("total", "pw", "ume", "reg"):
+        assert ta[1][key] == pytest.approx(tb[1][key], rel=1e-4, abs=1e-6), (key, ta[1], tb[1])
+    # the packaged-weights file of the run loads and colours points
+    from umereg.coloring.learned import LearnedColoring
+
+    col = LearnedColoring.from_weights(tmp_path / "b" / "weights_last.pt")
+    f = col(_tiny_pair().src[:500])
+    assert f.shape == (500, 32) and np.isfinite(f).all()
+    assert col.meta["voxel_size"] == 0.3 and col.meta["trained_steps"] == 2
+
+
+def test_log_has_expected_keys(tmp_path):
+    cfg = _config(tmp_path, steps=1, **{"validation.every": 1, "validation.at_start": False})
+    Trainer(cfg, tmp_path / "run", progress=False, log_fn=_quiet).run()
+    recs = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    kinds = [r["kind"] for r in recs]
+    assert kinds == ["train", "val"]
+    assert set(TRAIN_LOG_KEYS) <= set(recs[0])
+    assert set(VAL_LOG_KEYS) <= set(recs[1])
+    assert recs[1]["inlier_ratio"] is not None and 0.0 <= recs[1]["inlier_ratio"] <= 1.0
+    assert recs[1]["hyp_share"] is not None and 0.0 <= recs[1]["hyp_share"] <= 1.0
+    assert (tmp_path / "run" / "training_curves.png").stat().st_size > 1000
+    assert (tmp_path / "run" / "weights_best.pt").is_file()
+
+
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        ({"network": "resunet_huge"}, "unknown network"),
+        ({"lr": -1}, "lr"),
+        ({"steps": 0}, "steps"),
+        ({"data": {"world_seeds": [5, 1200]}}, "1000"),
+        ({"data": {"world_seeds": [1, 2], "val_world_seeds": [2]}}, "overlap"),
+        ({"data": {"sensors": ["hdl128"]}}, "sensors"),
+        ({"bogus": 1}, "bogus"),
+        ([1, 2], "JSON object"),
+    ],
+)
+def test_bad_config_is_a_clear_input_error(data, match):
+    with pytest.raises(InputError, match=match):
+        parse_train_config(data)
+
+
+def test_config_files_and_cli_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from umereg.cli import app
+
+    for name in ("train_outdoor", "train_smoke"):
+        cfg = load_train_config(f"configs/{name}.json")
+        assert all(s < 1000 for s in cfg.data.world_seeds + cfg.data.val_world_seeds)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"steps": "many"}')
+    res = CliRunner().invoke(app, ["train", "--config", str(bad), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "steps" in res.output
+    res = CliRunner().invoke(app, ["train", "--config", str(tmp_path / "nope.json"), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    (tmp_path / "junk.json").write_text("{not json")
+    res = CliRunner().invoke(app, ["train", "--config", str(tmp_path / "junk.json"), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "JSON" in res.output
+
+
+def test_yaw_folds_into_the_transform():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-10, 10, (100, 3))
+    T = make_T(rotation_z(25), [3.0, -1.0, 0.2])
+    tgt = transform_points(T, src)
+    s2, t2, T2 = yaw_pair(src, tgt, T, 130.0, -70.0)
+    np.testing.assert_allclose(transform_points(T2, s2), t2, atol=1e-9)
+
+
+def test_kitti_pairs_never_use_frame_15(shared_data):
+    from umereg.training.data import kitti_pairs
+
+    root = shared_data / "kitti"
+    if not (root / "pairs.txt").is_file():
+        pytest.skip("no KITTI pairs")
+    pairs = kitti_pairs(root)
+    assert pairs and all(int(a) <= 5 and int(b) <= 5 for _, a, b, _ in pairs)
