@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import umereg
+from umereg.cli.app import parse_overrides
 from umereg.config import preset
 from umereg.geometry import invert_T, make_T, rotation_z, transform_points
 from umereg.io import read_points
@@ -50,12 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     overrides = {"coloring.kind": args.coloring, "coloring.weights": args.weights}
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        try:
-            overrides[k] = json.loads(v)
-        except json.JSONDecodeError:
-            overrides[k] = v
+    overrides.update(parse_overrides(args.set))
     cfg = preset("outdoor").with_overrides(**overrides)
     cfg.save(args.out / "config.json")
     pipeline = umereg.Pipeline(cfg)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 import umereg
+from umereg.cli.app import parse_overrides
 from umereg.config import preset
 from umereg.io import read_points
 
@@ -29,12 +30,7 @@ def main():
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     overrides = {"coloring.kind": "geometric"}
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        try:
-            overrides[k] = json.loads(v)
-        except json.JSONDecodeError:
-            overrides[k] = v
+    overrides.update(parse_overrides(args.set))
     cfg = preset("outdoor").with_overrides(**overrides)
     src = read_points(args.root / f"sequences/00/velodyne/{args.pair[0]}.bin")
     tgt = read_points(args.root / f"sequences/00/velodyne/{args.pair[1]}.bin")
