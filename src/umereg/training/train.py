@@ -295,9 +295,15 @@ class Trainer:
             return True
         return False
 
+    def _save_best(self, rec: dict) -> None:
+        from umereg.nn import save_weights
+
+        save_weights(self.model, self.out / "weights_best.pt", fp16=True,
+                     meta={**self._weights_meta(), "val": {k: rec[k] for k in ("inlier_ratio", "hyp_share", "rr")}})
+
     # ------------------------------------------------------------------ loop
     def run(self) -> dict[str, Any]:
-        from umereg.nn import count_parameters, save_weights
+        from umereg.nn import count_parameters
 
         cfg = self.cfg
         self._t_session = time.time()
@@ -317,7 +323,8 @@ class Trainer:
                 if vcfg.every and vcfg.at_start and self.step == 0:
                     rec = self.validate()
                     self.log.write(rec)
-                    self._is_better(rec)
+                    if self._is_better(rec):
+                        self._save_best(rec)
                     prog.update(task, val=_val_str(rec))
                     self._print(f"validation @0: {_val_str(rec)}")
                 while self.step < cfg.steps:
@@ -339,8 +346,7 @@ class Trainer:
                         prog.update(task, val=_val_str(vrec))
                         self._print(f"validation @{self.step}: {_val_str(vrec)}")
                         if self._is_better(vrec):
-                            save_weights(self.model, self.out / "weights_best.pt", fp16=True,
-                                         meta={**self._weights_meta(), "val": {k: vrec[k] for k in ("inlier_ratio", "hyp_share", "rr")}})
+                            self._save_best(vrec)
                     if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or did_val:
                         self._checkpoint()
                         with contextlib.suppress(Exception):
