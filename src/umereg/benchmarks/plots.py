@@ -24,6 +24,19 @@ def _finite(a: Sequence[float | None]) -> np.ndarray:
     return x
 
 
+def _finish(plt, fig, ax, path, title, *, legend_loc: str, legend_size: int) -> Path:
+    """Grid, legend, title, save as PNG and close."""
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc=legend_loc, fontsize=legend_size)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_cre_cdf(runs: Mapping[str, Sequence[float | None]], path: str | Path, title: str | None = None) -> Path:
     """CDF of the cube reprojection error (unit cube) per run; a missing value counts as a failure."""
     plt = _plt()
@@ -43,15 +56,7 @@ def plot_cre_cdf(runs: Mapping[str, Sequence[float | None]], path: str | Path, t
     ax.set_ylim(0, 1.0)
     ax.set_xlabel("cube reprojection error CRE (m, unit cube)")
     ax.set_ylabel("share of pairs with CRE <= x")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, ax, path, title, legend_loc="upper left", legend_size=8)
 
 
 def plot_error_scatter(
@@ -75,12 +80,4 @@ def plot_error_scatter(
     ax.set_ylim(1e-3, 1e3)
     ax.set_xlabel("RRE (deg)")
     ax.set_ylabel("RTE (m)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower right", fontsize=7)
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, ax, path, title, legend_loc="lower right", legend_size=7)
