@@ -27,35 +27,29 @@ Cloud = Union[np.ndarray, Callable[[], np.ndarray]]
 def read_points_file(path: str | Path) -> np.ndarray:
     """(N, 3) float64 points of a scan file.
 
-    KITTI ``.bin`` (float32 N x 4), nuScenes ``.pcd.bin`` (float32 N x 5) and ``.npy``
-    are read here; every other format (PLY, PCD, ...) goes through ``umereg.io``.
-    GeoTransformer's 3DMatch ``.pth`` fragments (a torch-saved numpy array) are read with
-    ``torch.load``.
+    Every format of ``umereg.io`` (KITTI ``.bin``, nuScenes ``.pcd.bin``, PLY, PCD, ...)
+    is read by ``umereg.io.read_points`` with its corrupt-file checks; GeoTransformer's
+    3DMatch ``.pth`` fragments (a torch-saved numpy array) are read with ``torch.load``.
     """
+    from umereg.io import read_points
+
     path = Path(path)
     if not path.is_file():
         raise InputError(f"scan file {path} does not exist")
-    name = path.name.lower()
-    if name.endswith(".pcd.bin"):
-        raw = np.fromfile(path, dtype=np.float32)
-        if raw.size % 5:
-            raise InputError(f"{path}: size is not a multiple of 5 float32 (nuScenes x y z intensity ring)")
-        return raw.reshape(-1, 5)[:, :3].astype(np.float64)
-    if name.endswith(".bin"):
-        raw = np.fromfile(path, dtype=np.float32)
-        if raw.size % 4:
-            raise InputError(f"{path}: size is not a multiple of 4 float32 (KITTI x y z intensity)")
-        return raw.reshape(-1, 4)[:, :3].astype(np.float64)
-    if name.endswith(".npy"):
-        arr = np.load(path, allow_pickle=False)
-        return _as_points(arr, path)
-    if name.endswith(".pth"):
+    if path.name.lower().endswith(".pth"):
         return _as_points(_load_pth(path), path)
+    return np.asarray(read_points(path), dtype=np.float64)
+
+
+def read_pair_pickle(path: Path) -> Any:
+    """The entries of a benchmark pair pickle (FCGF / GeoTransformer), or a clear InputError."""
+    import pickle
+
     try:
-        from umereg import io as _io  # landing from another module; import lazily
-    except ImportError as exc:  # pragma: no cover - io not installed
-        raise InputError(f"cannot read {path}: umereg.io is unavailable ({exc})") from None
-    return np.asarray(_io.read_points(path), dtype=np.float64)
+        with open(path, "rb") as fh:
+            return pickle.load(fh)  # noqa: S301 - a benchmark list the user pointed us at
+    except (OSError, pickle.UnpicklingError, EOFError) as exc:
+        raise InputError(f"cannot read the pair pickle {path}: {exc}") from None
 
 
 def _as_points(arr: Any, path: Path) -> np.ndarray:

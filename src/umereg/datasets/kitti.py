@@ -31,14 +31,13 @@ in the tests):
 from __future__ import annotations
 
 import os
-import pickle
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterable, Literal, Sequence
 
 import numpy as np
 
-from umereg.datasets.base import Pair, PairList, PointsFile
+from umereg.datasets.base import Pair, PairList, PointsFile, read_pair_pickle
 from umereg.errors import InputError
 from umereg.geometry import invert_T
 
@@ -314,11 +313,7 @@ def load_umeregrobust_list(
 def load_fcgf_pickle(odo: KittiOdometry, path: str | Path, gt: str = "list") -> PairList:
     """FCGF / GeoTransformer KITTI pickle: ``transform`` maps frame1 (source) into frame0 (target)."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            entries = pickle.load(fh)  # noqa: S301 - a benchmark list the user pointed us at
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
-        raise InputError(f"cannot read the pair pickle {path}: {exc}") from None
+    entries = read_pair_pickle(path)
     pairs = []
     for e in entries:
         try:

@@ -16,13 +16,12 @@ Fragments are looked up under ``root`` by the first pattern that exists:
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from umereg.datasets.base import Pair, PairList, PointsFile
+from umereg.datasets.base import Pair, PairList, PointsFile, read_pair_pickle
 from umereg.errors import InputError
 
 FRAGMENT_PATTERNS = (
@@ -109,11 +108,7 @@ def load_3dmatch(root: str | Path, gt_dir: str | Path, benchmark: str | None = N
 def load_3dmatch_pickle(root: str | Path, path: str | Path) -> PairList:
     """GeoTransformer ``3DMatch.pkl`` / ``3DLoMatch.pkl`` (T maps pcd1 / frag_id1 into pcd0 / frag_id0)."""
     root, path = Path(root), Path(path)
-    try:
-        with open(path, "rb") as fh:
-            entries = pickle.load(fh)  # noqa: S301 - a benchmark list the user pointed us at
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
-        raise InputError(f"cannot read the pair pickle {path}: {exc}") from None
+    entries = read_pair_pickle(path)
     pairs = []
     for e in entries:
         try:
