@@ -3,7 +3,9 @@
     .venv/bin/python scripts/eval_kitti_pairs.py --out runs/kitti21 [--yaw-trials 1] [--coloring geometric]
 
 Each pair is registered as given and, per yaw trial, with a random yaw in [30, 180] deg
-applied to the source (GT adjusted). Writes results.jsonl, summary.json and config.json.
+applied to the source (GT adjusted). Writes results.jsonl, summary.json and config.json;
+the summary also splits the pairs that use frame 15 (kept out of training) from the rest.
+The issue's protocol is ``--yaw-trials 5`` (126 problems).
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ from umereg.config import preset
 from umereg.geometry import invert_T, make_T, rotation_z, transform_points
 from umereg.io import read_points
 from umereg.metrics import KITTI_5DEG_2M, NORMAL_PRECISION, STRICT_PRECISION, registration_errors, registration_recall
+
+
+# frame 15 is never used in training (umereg.training.data): the pairs with it are reported
+# separately as the real validation set of a learned coloring
+VALIDATION_FRAME = 15
 
 
 def load_pairs(root: Path):
@@ -87,7 +94,11 @@ def main() -> None:
                 print(f"{src}->{tgt} yaw {yaw:7.1f}: RRE {rre:7.3f} RTE {rte:7.3f} (coarse {rre_c:6.2f}/{rte_c:6.2f}) "
                       f"conf {res.confidence:.2f} {wall:.1f}s", flush=True)
     summary = {}
-    for name, sel in (("as_given", [r for r in rows if r["yaw"] == 0]), ("yawed", [r for r in rows if r["yaw"] != 0]), ("all", rows)):
+    frame15 = [r for r in rows if VALIDATION_FRAME in (int(r["src"]), int(r["tgt"]))]
+    others = [r for r in rows if VALIDATION_FRAME not in (int(r["src"]), int(r["tgt"]))]
+    groups = (("as_given", [r for r in rows if r["yaw"] == 0]), ("yawed", [r for r in rows if r["yaw"] != 0]),
+              ("all", rows), ("frame15", frame15), ("frames0to5", others))
+    for name, sel in groups:
         if not sel:
             continue
         rre = np.array([r["rre"] for r in sel])
