@@ -41,10 +41,26 @@ def test_oracle_pipeline_registers_large_rotations(yaw):
 def test_geometric_coloring_registers_synthetic_pair():
     src, tgt, T_gt, _ = _scan_pair(120.0, seed=3)
     # default SEM ("auto": MLS surface for these unorganised clouds)
-    with pytest.warns(UserWarning, match="geometric"):
-        result = umereg.register(src, tgt, n_keypoints=2500)
+    result = umereg.register(src, tgt, n_keypoints=2500, **{"coloring.kind": "geometric"})
     rre, rte = registration_errors(result.T_target_source, T_gt)
     assert rre <= 1.5 and rte <= 0.6, (rre, rte)
+    assert result.info["coloring"] == "geometric"
+
+
+def test_default_coloring_is_the_shipped_network_for_outdoor():
+    from umereg.coloring import GeometricColoring
+    from umereg.coloring.learned import LearnedColoring
+    from umereg.coloring.factory import GeometricFallbackWarning, make_coloring, packaged_weights
+    from umereg.config import preset
+
+    assert packaged_weights("outdoor") is not None, "src/umereg/weights/outdoor.pt must ship"
+    coloring = make_coloring(preset("outdoor").coloring, "outdoor")
+    assert isinstance(coloring, LearnedColoring)
+    # presets without shipped weights fall back to the geometric coloring, with a warning
+    assert packaged_weights("indoor") is None
+    with pytest.warns(GeometricFallbackWarning, match="indoor"):
+        fallback = make_coloring(preset("indoor").coloring, "indoor")
+    assert isinstance(fallback, GeometricColoring)
 
 
 def test_far_from_origin_coordinates_keep_precision():

@@ -73,6 +73,7 @@ def run_demo(
                                      progress=lambda stage: status.update(f"registering: {stage}"))
     for w in caught:
         console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
+    console.print(f"coloring: {result.info.get('coloring')}", highlight=False)
     rre, rte = registration_errors(result.T_target_source, T_gt)
     rre_c, rte_c = registration_errors(result.T_target_source_coarse, T_gt)
     ok = rre <= NORMAL_PRECISION[0] and rte <= NORMAL_PRECISION[1]

@@ -187,6 +187,7 @@ class Pipeline:
         timer.timings["total"] = time.perf_counter() - t_start
         info["match_dpf_median"] = float(np.median(d_pf))
         info["cpu_times"] = timer.cpu_times
+        info["coloring"] = getattr(self.colorings[0], "name", type(self.colorings[0]).__name__)
         return RegistrationResult(
             T_target_source=compose(T_local),
             T_target_source_coarse=compose(T_local_coarse),

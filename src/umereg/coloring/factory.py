@@ -36,8 +36,8 @@ def make_coloring(config: ColoringConfig, preset: str = "outdoor", seed: int = 0
                 f"no learned weights for preset {preset!r}: pass --weights PATH or use the geometric coloring"
             )
         warnings.warn(
-            f"no learned weights for preset {preset!r}: using the training-free geometric coloring, "
-            "which is much less accurate on real scans (pass --weights PATH to use a trained network)",
+            f"no learned weights ship for preset {preset!r}: using the training-free geometric coloring "
+            "(pass --weights PATH to use a trained network, or --coloring geometric to silence this)",
             GeometricFallbackWarning,
             stacklevel=3,
         )
