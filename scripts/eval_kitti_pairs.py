@@ -23,6 +23,7 @@ import numpy as np
 import umereg
 from umereg.cli.app import parse_overrides
 from umereg.config import preset
+from umereg.datasets.kitti import read_pairs_table
 from umereg.geometry import invert_T, make_T, rotation_z, transform_points
 from umereg.io import read_points
 from umereg.metrics import KITTI_5DEG_2M, NORMAL_PRECISION, STRICT_PRECISION, registration_errors, registration_recall
@@ -34,16 +35,7 @@ VALIDATION_FRAME = 15
 
 
 def load_pairs(root: Path):
-    pairs = []
-    for line in (root / "pairs.txt").read_text().splitlines():
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        seq, src, tgt = parts[0], parts[1], parts[2]
-        T = np.eye(4)
-        T[:3, :4] = np.array([float(v) for v in parts[5:17]]).reshape(3, 4)
-        pairs.append((seq, src, tgt, T))
-    return pairs
+    return read_pairs_table(root / "pairs.txt")
 
 
 def main() -> None:

@@ -11,18 +11,16 @@ import numpy as np
 import pytest
 
 import umereg
+from umereg.datasets.kitti import read_pairs_table
 from umereg.geometry import invert_T, make_T, rotation_z, transform_points
 from umereg.io import read_points
 from umereg.metrics import NORMAL_PRECISION, registration_errors
 
 
 def _pair(root, src="000015", tgt="000000"):
-    for line in (root / "pairs.txt").read_text().splitlines():
-        parts = line.split()
-        if len(parts) >= 17 and parts[1] == src and parts[2] == tgt:
-            T = np.eye(4)
-            T[:3, :4] = np.array([float(v) for v in parts[5:17]]).reshape(3, 4)
-            velo = root / "sequences" / parts[0] / "velodyne"
+    for seq, s, t, T in read_pairs_table(root / "pairs.txt"):
+        if (s, t) == (src, tgt):
+            velo = root / "sequences" / seq / "velodyne"
             return read_points(velo / f"{src}.bin"), read_points(velo / f"{tgt}.bin"), T
     pytest.skip(f"pair {src}->{tgt} not in {root / 'pairs.txt'}")
 

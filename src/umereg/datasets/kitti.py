@@ -61,6 +61,25 @@ def read_kitti_calib(path: str | Path) -> np.ndarray:
     raise InputError(f"{path} has no 'Tr:' line")
 
 
+def read_pairs_table(path: str | Path) -> list[tuple[str, str, str, np.ndarray]]:
+    """Rows ``seq src tgt ... T(3x4, columns 5-16)`` of a ``pairs.txt`` table (the layout of
+    ``../shared/data/kitti/pairs.txt``) as ``(seq, src, tgt, T_target_source)``; ``#`` lines skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path} does not exist")
+    out = []
+    for ln, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) < 17:
+            raise InputError(f"{path}:{ln}: expected seq, src, tgt and a 3x4 transform in columns 5-16")
+        T = np.eye(4)
+        T[:3, :4] = np.array([float(v) for v in parts[5:17]]).reshape(3, 4)
+        out.append((parts[0], parts[1], parts[2], T))
+    return out
+
+
 def read_kitti_poses(path: str | Path) -> np.ndarray:
     """(F, 4, 4) poses of a KITTI / SemanticKITTI poses file (3x4 row-major per line)."""
     path = Path(path)

@@ -182,29 +182,16 @@ def _generate_worker(specs: list[dict], cfg_json: str, root: str) -> None:  # pr
         cache.save(key, pair, {"spec": asdict(spec)})
 
 
-def _kitti_T(row: list[str]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :4] = np.array([float(v) for v in row[5:17]]).reshape(3, 4)
-    return T
-
-
 def kitti_pairs(root: str | os.PathLike) -> list[tuple[str, str, str, np.ndarray]]:
     """Real KITTI training pairs from ``root/pairs.txt``: both frames in 0-5 (sequence 00);
     any pair using another frame (frame 15: the real validation) is left out."""
-    root = Path(root)
-    f = root / "pairs.txt"
+    from umereg.datasets.kitti import read_pairs_table
+
+    f = Path(root) / "pairs.txt"
     if not f.is_file():
         raise InputError(f"{f} does not exist (data.kitti_root)")
-    out = []
-    for line in f.read_text().splitlines():
-        if not line.strip() or line.startswith("#"):
-            continue
-        parts = line.split()
-        seq, a, b = parts[0], parts[1], parts[2]
-        if seq != "00" or int(a) not in KITTI_TRAIN_FRAMES or int(b) not in KITTI_TRAIN_FRAMES:
-            continue
-        out.append((seq, a, b, _kitti_T(parts)))
-    return out
+    return [(seq, a, b, T) for seq, a, b, T in read_pairs_table(f)
+            if seq == "00" and int(a) in KITTI_TRAIN_FRAMES and int(b) in KITTI_TRAIN_FRAMES]
 
 
 class PairSource:
