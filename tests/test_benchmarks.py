@@ -8,6 +8,7 @@ The builders run on a tiny KITTI layout written here: a circular trajectory (rad
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -400,3 +401,162 @@ def test_runner_every_selection(tmp_path: Path):
     assert s2["n_new"] == 1 and s2["n_resumed"] == 1
     _, summary, records = load_run(tmp_path / "e")  # the summary of the last selection
     assert [r["id"] for r in records] == ["toy0", "toy1"] and summary["n_pairs"] == 2
+
+
+# --------------------------------------------------------------------------- KISS-Matcher baseline
+
+
+def test_kiss_matcher_options_and_missing_package(monkeypatch):
+    import builtins
+
+    m = get_method("kiss-matcher")
+    opts = m.resolve({"preset": "outdoor"})
+    assert opts["voxel"] == 0.3 and opts["icp_distances"] == [1.5, 0.6, 0.2] and opts["icp_type"] == "ICP"
+    assert m.resolve({"preset": "indoor"})["voxel"] == 0.05 and m.resolve({"preset": "indoor"})["inlier_ratio"]
+    assert m.resolve({"overrides": {"icp_distances": []}})["icp_distances"] == []
+    with pytest.raises(InputError, match="unknown option"):
+        m.resolve({"overrides": {"nope": 1}})
+    with pytest.raises(InputError, match="icp_type"):
+        m.resolve({"overrides": {"icp_type": "nope"}})
+    real_import = builtins.__import__
+
+    def no_kiss(name, *a, **k):
+        if name == "kiss_matcher" or name.startswith("kiss_matcher."):
+            raise ImportError("No module named 'kiss_matcher'")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_kiss)
+    with pytest.raises(InputError, match=r"pip install 'umereg\[kiss\]'"):
+        m(np.zeros((10, 3)), np.zeros((10, 3)), opts)
+
+
+def test_kiss_matcher_registers_synthetic_pair(layout: KittiOdometry, tmp_path: Path):
+    pytest.importorskip("kiss_matcher")
+    pl = layout.pairs([("00", 2, 0)])
+    s = run_benchmark(pl, "kiss-matcher", tmp_path / "km", {"overrides": {"inlier_ratio": True}}, threads=2,
+                      progress=False, plots=False)
+    rec = load_results(tmp_path / "km")[0]
+    assert not rec["failed"], rec
+    assert s["rr_normal"] == 1.0, rec  # 4 m apart, clean fabricated scans
+    assert "rre_coarse_deg" in rec and 0 <= rec["inlier_ratio"] <= 1 and rec["n_correspondences"] > 0
+    t = rec["extras"]["timings"]
+    assert t["kiss_matcher"] > 0 and t["icp"] >= 0 and "kiss_matcher.features" in t
+    assert set(rec["extras"]["cpu_times"]) == {"kiss_matcher", "icp", "total"}
+
+
+# --------------------------------------------------------------------------- speed benchmark
+
+
+def _tiny_kitti(root: Path) -> Path:
+    """A KITTI-like folder with pairs.txt and two scans: frame 1 is frame 0 moved by T (1 m, 5 deg)."""
+    rng = np.random.default_rng(3)
+    world = _world(rng)[::8]
+    vel = root / "sequences" / "00" / "velodyne"
+    vel.mkdir(parents=True)
+    T = make_T(rotation_z(5.0), [1.0, 0.2, 0.0])  # maps frame 1 (source) into frame 0 (target)
+    scan0 = world[np.linalg.norm(world[:, :2], axis=1) < 40]
+    scan1 = transform_points(invert_T(T), scan0)
+    for i, pts in enumerate((scan0, scan1)):
+        np.column_stack([pts, np.zeros(len(pts))]).astype(np.float32).tofile(vel / f"{i:06d}.bin")
+    row = " ".join(f"{v:.9f}" for v in T[:3].ravel())
+    (root / "pairs.txt").write_text(f"# seq src tgt dist rot T\n00 000001 000000 1.02 5.00 {row}\n")
+    return root
+
+
+def test_speed_pairs_and_specs(tmp_path: Path):
+    from umereg.benchmarks.speed import kitti_pairs, method_specs, parse_method_sets, parse_pids
+
+    root = _tiny_kitti(tmp_path / "kitti")
+    pl = kitti_pairs(root, [("00", 1, 0)])
+    assert pl[0]["id"] == "00:000001->000000" and np.asarray(pl[0]["T_target_source"]).shape == (4, 4)
+    assert len(kitti_pairs(root, all_pairs=True)) == 1
+    with pytest.raises(InputError, match="not in"):
+        kitti_pairs(root, [("00", 5, 0)])
+    sets = parse_method_sets(["umereg:n_keypoints=500", "kiss-matcher:voxel=0.5"])
+    assert sets == {"umereg": {"n_keypoints": 500}, "kiss-matcher": {"voxel": 0.5}}
+    specs = method_specs(["umereg", "kiss-matcher"], coloring="geometric", sets=sets)
+    assert specs[0]["options"]["config"]["keypoints"]["n_keypoints"] == 500 and specs[1]["options"]["voxel"] == 0.5
+    with pytest.raises(InputError, match="METHOD:KEY=VALUE"):
+        parse_method_sets(["n_keypoints=5"])
+    with pytest.raises(InputError, match="not benchmarked"):
+        method_specs(["identity"], sets={"umereg": {"n_keypoints": 5}})
+    with pytest.raises(InputError, match="unknown option"):
+        method_specs(["kiss-matcher"], sets={"kiss-matcher": {"bogus": 1}})
+    assert parse_pids("12, 34,") == [12, 34]
+    with pytest.raises(InputError):
+        parse_pids("12,abc")
+
+
+def test_pause_stops_and_always_resumes():
+    import os
+    import subprocess
+
+    from umereg.benchmarks.speed import _proc_stat, paused
+
+    child = subprocess.Popen(["sleep", "60"])
+    try:
+        with paused([child.pid], log=lambda m: None) as stopped:
+            assert stopped == [child.pid]
+            for _ in range(100):  # SIGSTOP is delivered asynchronously
+                if _proc_stat(child.pid)[0] == "T":
+                    break
+                time.sleep(0.01)
+            assert _proc_stat(child.pid)[0] == "T"
+        assert _proc_stat(child.pid)[0] != "T"
+        with pytest.raises(RuntimeError):  # resumed on an exception too
+            with paused([child.pid], log=lambda m: None):
+                raise RuntimeError("boom")
+        time.sleep(0.05)
+        assert _proc_stat(child.pid)[0] != "T"
+        with pytest.raises(InputError, match="refusing"):
+            with paused([os.getpid()]):
+                pass
+        with pytest.raises(InputError, match="no process"):
+            with paused([2**22 + 12345]):
+                pass
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_bench_speed_end_to_end(tmp_path: Path):
+    """``umereg bench-speed`` over a tiny pair: one child process, JSON + markdown, pause/resume (~5 s)."""
+    import subprocess
+
+    from typer.testing import CliRunner
+
+    from umereg.cli import app
+    from umereg.cli import bench_speed_cmd  # noqa: F401  (registers the command)
+
+    root = _tiny_kitti(tmp_path / "kitti")
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        res = CliRunner().invoke(app, ["bench-speed", "--root", str(root), "--pairs", "1:0", "--methods", "identity",
+                                       "--runs", "2", "--threads", "1", "--out", str(tmp_path / "sp"),
+                                       "--pause-pids", str(sleeper.pid), "--omp-wait-policy", "passive"])
+        assert res.exit_code == 0, res.output
+        from umereg.benchmarks.speed import _proc_stat
+
+        assert _proc_stat(sleeper.pid)[0] != "T"
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    rep = json.loads((tmp_path / "sp" / "speed.json").read_text())
+    assert rep["paused_pids"] == [sleeper.pid] and rep["threads"] == 1 and len(rep["cpus"]) == 1
+    assert rep["env"]["OMP_WAIT_POLICY"] == "PASSIVE" and rep["env"]["OMP_NUM_THREADS"] == "1"
+    m = rep["methods"]["identity"]
+    assert "error" not in m, m
+    s = m["summary"]
+    assert s["n_runs"] == 2 and s["rr_normal"] == 0.0  # the identity is 1 m / 5 deg off
+    assert s["median_wall_s"] >= 0 and s["p90_wall_s"] >= s["median_wall_s"] and s["median_cpu_s"] >= 0
+    assert m["peak_rss_mib"] > 10 and m["affinity"] == rep["cpus"] and m["warmup_wall_s"] >= 0
+    assert s["per_pair"]["00:000001->000000"]["rre_deg"] == pytest.approx(5.0, abs=1e-4)
+    md = (tmp_path / "sp" / "speed.md").read_text()
+    assert "| identity | 2 |" in md and "peak RSS" in md
+    # an unknown method is a one-line error before any child starts
+    res = CliRunner().invoke(app, ["bench-speed", "--root", str(root), "--pairs", "1:0", "--methods", "nope",
+                                   "--out", str(tmp_path / "sp2")])
+    assert res.exit_code == 2 and "unknown method" in res.output
+    res = CliRunner().invoke(app, ["bench-speed", "--root", str(root), "--pairs", "1:0", "--methods", "identity",
+                                   "--omp-wait-policy", "spin", "--out", str(tmp_path / "sp3")])
+    assert res.exit_code == 2 and "omp_wait_policy" in res.output

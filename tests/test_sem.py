@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -280,3 +285,135 @@ def test_cli_sem(tmp_path, scene):
     np.save(cube, np.random.default_rng(0).uniform(-5, 5, (5000, 3)))
     res = runner.invoke(app, ["sem", str(cube), "--method", "range_image"])
     assert res.exit_code == 2
+
+
+# --------------------------------------------------------------------------- maps: large unorganised clouds
+
+MLS = SEMConfig(method="mls", voxel_size=RHO)
+UTM_VOXELS = np.array([1_666_667, 13_333_333, 333])  # an offset of whole voxels, ~(0.5e6, 4e6, 100) m
+
+
+@pytest.fixture(scope="module")
+def map_cloud(scene):
+    """Two overlapping copies of the constructed scan, 3.8 m apart, shuffled: a small map."""
+    points, _ = scene
+    m = np.concatenate([points, points[::2] + np.array([3.7, 0.9, 0.05])])
+    return m[np.random.default_rng(5).permutation(len(m))]
+
+
+def _keys(sem, shift=None):
+    k = np.floor(sem / RHO).astype(np.int64)
+    return set(map(tuple, k if shift is None else k - shift))
+
+
+def test_mls_result_does_not_depend_on_point_order_or_uniform_duplicates(map_cloud):
+    ref = equalize(map_cloud, MLS)
+    assert len(ref) > len(voxel_downsample(map_cloud, RHO)[0])  # it fills something
+    rng = np.random.default_rng(1)
+    np.testing.assert_array_equal(equalize(map_cloud[rng.permutation(len(map_cloud))], MLS), ref)
+    # every point twice / three times: the same sub-voxel centroids, bit for bit
+    for k in (2, 3):
+        dup = np.repeat(map_cloud, k, axis=0)
+        np.testing.assert_array_equal(equalize(dup[rng.permutation(len(dup))], MLS), ref)
+    # some points duplicated (overlapping scans): the centroids move a little, the voxels hardly
+    part = np.concatenate([map_cloud, map_cloud[::3]])
+    a, b = _keys(ref), _keys(equalize(part[rng.permutation(len(part))], MLS))
+    assert len(a & b) / len(a | b) > 0.99
+
+
+def test_mls_in_slabs_is_identical_to_one_pass(map_cloud):
+    from umereg.sem.surface import mls_equalize
+
+    ref = mls_equalize(map_cloud, MLS, tile_points=10**9)
+    for tile in (60_000, 15_000):  # 3-4 slabs; at least 8 halos wide, so some hold more
+        np.testing.assert_array_equal(mls_equalize(map_cloud, MLS, tile_points=tile), ref)
+
+
+def test_mls_far_from_the_origin_matches_the_centred_cloud(map_cloud):
+    ref = equalize(map_cloud, MLS)
+    far_pts = map_cloud + UTM_VOXELS * RHO
+    far = equalize(far_pts, MLS)
+    a, b = _keys(ref), _keys(far, UTM_VOXELS)
+    assert abs(len(far) - len(ref)) <= 2
+    assert len(a & b) / len(a | b) > 0.999
+    # auto: far from the origin is no sensor-frame scan, rejected without the beam search
+    assert recover_beams(far_pts) is None
+    np.testing.assert_array_equal(equalize(far_pts, SEMConfig()), far)
+
+
+def test_large_shuffled_scan_still_gets_its_beams(scene):
+    # more than beams.LARGE points: the elevation sample shows the beams, the full recovery runs
+    from umereg.sem import beams
+
+    points, ring = scene
+    big = np.concatenate([points] * 3)
+    perm = np.random.default_rng(2).permutation(len(big))
+    assert len(big) > beams.LARGE
+    info = recover_beams(big[perm])
+    assert info is not None and info.source == "elevation" and info.n_beams == 64
+    assert np.mean(info.beam == np.concatenate([ring] * 3)[perm]) > 0.99
+
+
+def _synthetic_map(n: int, seed: int = 0) -> np.ndarray:
+    """Ground (gentle waves) 120 m x 120 m, 40 wall / facade segments and 60 poles, at UTM
+    offsets; n points, float64, in no order."""
+    rng = np.random.default_rng(seed)
+    n_g, n_w = int(n * 0.6), int(n * 0.3)
+    n_p = n - n_g - n_w
+    g = rng.uniform(-60, 60, (n_g, 2))
+    ground = np.c_[g, 0.3 * np.sin(g[:, 0] / 7.0) * np.cos(g[:, 1] / 11.0)]
+    seg = rng.integers(0, 40, n_w)
+    a0 = rng.uniform(0, np.pi, 40)[seg]
+    c = rng.uniform(-55, 55, (40, 2))[seg]
+    s = rng.uniform(-8, 8, n_w)
+    walls = np.c_[c[:, 0] + s * np.cos(a0), c[:, 1] + s * np.sin(a0), rng.uniform(0, 6, n_w)]
+    pole = rng.integers(0, 60, n_p)
+    ang = rng.uniform(0, 2 * np.pi, n_p)
+    pc = rng.uniform(-55, 55, (60, 2))[pole]
+    poles = np.c_[pc[:, 0] + 0.15 * np.cos(ang), pc[:, 1] + 0.15 * np.sin(ang), rng.uniform(0, 5, n_p)]
+    m = np.concatenate([ground, walls, poles])
+    m += rng.normal(scale=0.01, size=m.shape)
+    m = m[rng.permutation(n)]
+    m += np.array([500_000.0, 4_000_000.0, 100.0])
+    return m
+
+
+_MEMORY_CHILD = """
+import json, os, resource, sys, time
+import numpy as np
+from umereg.config import SEMConfig
+from umereg.sem import equalize, resolve_method
+p = np.load(sys.argv[1])
+from umereg.sem.surface import mls_equalize
+equalize(p[:20000].copy(), SEMConfig())  # kernels loaded / compiled, the slab path too
+mls_equalize(p[:60000].copy(), SEMConfig(), tile_points=20000)
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+before = rss()
+t0, c0 = time.perf_counter(), time.process_time()
+out = equalize(p, SEMConfig())
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(dict(before=before, peak=peak, wall=wall, cpu=cpu, n_out=len(out),
+                      method=resolve_method(p, SEMConfig())[0])))
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs Linux /proc")
+def test_two_million_point_map_in_bounded_memory(tmp_path):
+    """The SEM of a 2 M-point map (48 MB of float64; sparse: ~0.85 sub-voxels per point, the
+    costly case) in bounded memory: no N x k neighbour arrays, no N-sized sort keys, the MLS
+    in slabs of ~1 M points (measured: ~180 MB on top of the input)."""
+    n = 2_000_000
+    path = tmp_path / "map.npy"
+    np.save(path, _synthetic_map(n))
+    proc = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(path)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rec = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert rec["method"] == "mls"
+    extra = rec["peak"] - rec["before"]
+    assert extra < 320, rec
+    assert rec["n_out"] > 100_000
+    assert rec["cpu"] < 20.0, rec  # ~1 s on one idle core

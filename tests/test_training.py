@@ -192,3 +192,65 @@ def test_kitti_pairs_never_use_frame_15(shared_data):
         pytest.skip("no KITTI pairs")
     pairs = kitti_pairs(root)
     assert pairs and all(int(a) <= 5 and int(b) <= 5 for _, a, b, _ in pairs)
+
+
+def test_a_fresh_machine_resumes_from_the_compact_committed_state(tmp_path):
+    """Only state_dir survives (the repository): --resume continues the same run from it."""
+    import shutil
+
+    state = tmp_path / "committed"
+    cfg = _config(tmp_path, steps=2, state_dir=str(state))
+    Trainer(cfg, tmp_path / "a", progress=False, log_fn=_quiet).run()
+    log_a = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+
+    cfg1 = cfg.model_copy(update={"steps": 1, "state_dir": str(tmp_path / "committed_b")})
+    Trainer(cfg1, tmp_path / "b", progress=False, log_fn=_quiet).run()
+    ck = torch.load(tmp_path / "committed_b" / "state.pt", weights_only=False)
+    assert ck["format"] == "umereg-train-state" and ck["step"] == 1
+    assert all(t.dtype == torch.bfloat16 for s in ck["optimizer"]["state"].values()
+               for t in s.values() if torch.is_tensor(t) and t.dim() > 0)
+    with pytest.raises(InputError, match="--resume"):  # a new run must not overwrite a committed state
+        Trainer(cfg1.model_copy(update={"steps": 2}), tmp_path / "other", progress=False, log_fn=_quiet)
+    shutil.rmtree(tmp_path / "b")  # the fresh machine: no runs/ folder
+    cfg2 = cfg1.model_copy(update={"steps": 2})
+    Trainer(cfg2, tmp_path / "b", resume=True, progress=False, log_fn=_quiet).run()
+    log_b = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    ta = [r for r in log_a if r["kind"] == "train"]
+    tb = [r for r in log_b if r["kind"] == "train"]
+    assert [r["step"] for r in tb][-1] == 2
+    # Adam moments travel in bf16: the resumed step agrees closely, not bitwise
+    assert ta[1]["total"] == pytest.approx(tb[-1]["total"], rel=2e-2)
+    assert (tmp_path / "committed_b" / "weights_last.pt").is_file()
+    assert (tmp_path / "committed_b" / "log.jsonl").is_file()
+
+
+def test_cosine_schedule_warms_up_and_decays():
+    from umereg.training.train import learning_rate
+
+    cfg = parse_train_config({"steps": 100, "lr": 1e-3, "lr_schedule": "cosine", "warmup_steps": 10, "lr_min": 1e-5})
+    lrs = [learning_rate(cfg, s) for s in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(lrs[9:], lrs[10:]))
+    assert learning_rate(cfg, 100) == pytest.approx(1e-5)
+    assert learning_rate(parse_train_config({"lr": 3e-4}), 50) == 3e-4
+
+
+def test_tilted_and_limited_fov_specs_are_deterministic_and_keep_old_keys():
+    from umereg.sim import limit_fov, mount_tilt_T
+    from umereg.training.config import DataConfig
+
+    base = DataConfig(world_seeds=[0, 1], n_pairs=20)
+    hard = DataConfig(world_seeds=[0, 1], n_pairs=20, tilt_share=0.5, fov_share=0.5)
+    a, b = pair_specs(base, "train", 20, 0), pair_specs(hard, "train", 20, 0)
+    # the base draws are unchanged; only tilt / field of view are added
+    assert [(s.distance_m, s.yaw_src) for s in a] == [(s.distance_m, s.yaw_src) for s in b]
+    assert pair_specs(hard, "train", 20, 0) == b
+    assert all(s.tilt_src == (0.0, 0.0) and s.fov_src[0] == 360.0 for s in a)
+    assert any(s.tilt_src != (0.0, 0.0) for s in b) and any(s.fov_tgt[0] < 360.0 for s in b)
+    assert all(abs(v) <= 20.0 for s in b for v in s.tilt_src + s.tilt_tgt)
+    assert "tilt_src" not in a[0].key_dict()
+    R = mount_tilt_T(10.0, -5.0)[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    pts = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.7, -0.7, 0.0]])
+    assert len(limit_fov(pts, 100.0)) == 2 and len(limit_fov(pts, 360.0)) == 4
+    assert np.allclose(limit_fov(pts, 10.0, centre_deg=180.0), [[-1.0, 0.0, 0.0]])

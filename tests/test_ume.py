@@ -88,6 +88,20 @@ def test_dpf_nearest_matches_full_matrix():
     np.testing.assert_allclose(cd, D.min(axis=0), atol=1e-5)
 
 
+def test_bf16_shortlist_with_exact_rerank_finds_the_fp32_neighbours():
+    rng = np.random.default_rng(5)
+    Ht = rng.normal(size=(400, 32, 4))
+    Hs = Ht[rng.permutation(400)[:300]] + 0.05 * rng.normal(size=(300, 32, 4))  # noisy copies
+    vs = projection_vectors(grassmann_bases(Hs))
+    vt = projection_vectors(grassmann_bases(Ht))
+    D = dpf_matrix(vs, vt)
+    ra, rd, ca, cd = dpf_nearest(vs, vt, chunk_size=64, precision="bf16")
+    assert np.mean(ra == D.argmin(axis=1)) >= 0.99
+    # the returned distances are the exact (fp32) ones of the returned neighbours
+    np.testing.assert_allclose(rd, D[np.arange(len(ra)), ra], atol=1e-4)
+    np.testing.assert_allclose(cd, D[ca, np.arange(len(ca))], atol=1e-4)
+
+
 def test_rank_deficient_descriptors_are_flagged():
     rng = np.random.default_rng(4)
     H = rng.normal(size=(3, 32, 4))

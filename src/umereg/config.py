@@ -82,6 +82,7 @@ class ColoringConfig(_Section):
 
 class KeypointConfig(_Section):
     n_keypoints: int = Field(10_000, gt=0, description="random SEM points per cloud (same count both sides)")
+    first_pass: int = Field(0, ge=0, description="keypoints of a cheaper first pass (0: one pass); see Registrar")
 
 
 class DescriptorConfig(_Section):
@@ -96,6 +97,7 @@ class DescriptorConfig(_Section):
 class MatchingConfig(_Section):
     method: Literal["nn_softmax", "hungarian", "mutual_nn"] = "nn_softmax"
     n_hypotheses: int = Field(2500, gt=0, description="matches turned into RTUME hypotheses")
+    first_pass_hypotheses: int = Field(1000, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
     precision: Literal["fp32", "bf16"] = Field("fp32", description="GEMM precision of the nearest-neighbour search")
@@ -106,6 +108,9 @@ class SelectionConfig(_Section):
 
     source_voxel: float = Field(0.6, gt=0)
     target_voxel: float = Field(0.3, gt=0)
+    field_cell: float = Field(
+        0.6, gt=0, description="cell of the kernel field used for the coarse scoring of all hypotheses (m); "
+                               "small next to sigma, and small enough for the field to stay in cache")
     n_points: int = Field(10_000, gt=0, description="points per cloud used for scoring")
     k: int = Field(20, gt=0, description="target neighbours per transformed source point")
     sigma: float = Field(1.5, gt=0, description="Cauchy kernel scale (m)")
@@ -116,6 +121,8 @@ class SelectionConfig(_Section):
     refine_top: int = Field(10, gt=0, description="hypotheses rescored exactly with all n_points")
     agree_rre_deg: float = Field(5.0, gt=0, description="hypotheses within this and agree_rte_m of the winner agree")
     agree_rte_m: float = Field(2.0, gt=0)
+    accept_confidence: float = Field(
+        0.5, ge=0, le=1, description="a first pass whose confidence (agreement) reaches this is accepted")
 
 
 class RefinementConfig(_Section):
@@ -189,6 +196,7 @@ def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
             "descriptor.radius": 5.0 * s,
             "selection.source_voxel": 0.6 * s,
             "selection.target_voxel": 0.3 * s,
+            "selection.field_cell": 0.6 * s,
             "selection.sigma": 1.5 * s,
             "selection.agree_rte_m": 2.0 * s,
             "refinement.max_correspondence": 0.2 * s,

@@ -106,6 +106,86 @@ def voxel_keys(points: np.ndarray, voxel_size: float, origin: np.ndarray | None 
     return np.floor((np.asarray(points, dtype=np.float64) - origin) / voxel_size).astype(np.int64)
 
 
+@nb.njit(cache=True)
+def _voxel_bounds(points, order, voxel_size):
+    # per-axis min / max of floor(p / voxel_size) (the int64 keys of voxel_keys, origin 0)
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    for t in range(order.shape[0] if order.shape[0] else points.shape[0]):
+        i = order[t] if order.shape[0] else t
+        for c in range(3):
+            k = np.int64(np.floor(np.float64(points[i, c]) / voxel_size))
+            if k < lo[c]:
+                lo[c] = k
+            if k > hi[c]:
+                hi[c] = k
+    return lo, hi
+
+
+@nb.njit(cache=True)
+def _voxel_first(points, order, voxel_size, lo, d1, d2, tkey, tval, mask, start, count):
+    """Insert flat voxel keys of rows ``start..`` (in ``order`` when given) into the hash
+    map key -> first row; stops when half full (returns the next position)."""
+    limit = (mask + 1) // 2
+    n = order.shape[0] if order.shape[0] else points.shape[0]
+    for t in range(start, n):
+        if count >= limit:
+            return count, t
+        i = order[t] if order.shape[0] else t
+        k0 = np.int64(np.floor(np.float64(points[i, 0]) / voxel_size)) - lo[0]
+        k1 = np.int64(np.floor(np.float64(points[i, 1]) / voxel_size)) - lo[1]
+        k2 = np.int64(np.floor(np.float64(points[i, 2]) / voxel_size)) - lo[2]
+        key = (k0 * d1 + k1) * d2 + k2
+        x = np.uint64(key)
+        x = (x ^ (x >> np.uint64(31))) * np.uint64(0x7FB5D329728EA185)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x81DADEF4BC2DD44D)
+        h = np.int64(x ^ (x >> np.uint64(33))) & mask
+        while True:
+            v = tkey[h]
+            if v == key:
+                break
+            if v == -1:
+                tkey[h] = key
+                tval[h] = i
+                count += 1
+                break
+            h = (h + 1) & mask
+    return count, n
+
+
+def _voxel_first_index(points: np.ndarray, order: np.ndarray | None, voxel_size: float) -> np.ndarray | None:
+    """Row of the first point (in ``order``) of every voxel, sorted by voxel key; one hash
+    pass (linear in N, no N-sized temporaries). None when the keys do not fit an int64."""
+    o = np.zeros(0, np.int64) if order is None else np.ascontiguousarray(order, dtype=np.int64)
+    lo, hi = _voxel_bounds(points, o, float(voxel_size))
+    dims = hi - lo + 1
+    if np.prod(dims.astype(np.float64)) >= 2**62:
+        return None
+    n = len(points)
+    cap = 1 << int(np.ceil(np.log2(max(64, 2 * min(n, 1 << 16) + 2))))
+    tkey = np.full(cap, -1, np.int64)
+    tval = np.zeros(cap, np.int64)
+    count, t = 0, 0
+    while True:
+        count, t = _voxel_first(points, o, float(voxel_size), lo, int(dims[1]), int(dims[2]),
+                                tkey, tval, cap - 1, t, count)
+        count, t = int(count), int(t)
+        if t >= n:
+            break
+        vals = tval[tkey != -1]
+        cap *= 4
+        tkey = np.full(cap, -1, np.int64)
+        tval = np.zeros(cap, np.int64)
+        # re-insert the kept (key -> first row) pairs: rows of the kept points, in order
+        rows = np.ascontiguousarray(vals)
+        c2, _ = _voxel_first(points, rows, float(voxel_size), lo, int(dims[1]), int(dims[2]),
+                             tkey, tval, cap - 1, 0, 0)
+        assert int(c2) == count
+    used = tkey != -1
+    keys, vals = tkey[used], tval[used]
+    return vals[np.argsort(keys)]
+
+
 def voxel_downsample(
     points: np.ndarray,
     voxel_size: float,
@@ -121,7 +201,7 @@ def voxel_downsample(
 
     Returns ``(points_out (V, 3), index (V,))``; ``index`` points into the input rows of the
     kept points (so attributes can follow). Output order is sorted by voxel key, so it is
-    deterministic.
+    deterministic. Linear in N (one hash pass, then a sort of the V kept voxels).
     """
     points = np.asarray(points)
     if voxel_size <= 0:
@@ -129,16 +209,21 @@ def voxel_downsample(
     n = len(points)
     if n == 0:
         return points[:0].copy(), np.zeros(0, dtype=np.int64)
-    order = np.arange(n) if seed is None else np.random.default_rng(seed).permutation(n)
-    keys = voxel_keys(points[order], voxel_size)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    if np.prod(dims.astype(np.float64)) < 2**62:
-        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-        _, first = np.unique(flat, return_index=True)
-    else:  # pragma: no cover - enormous extents
-        _, first = np.unique(keys, axis=0, return_index=True)
-    index = order[first]
+    order = None if seed is None else np.random.default_rng(seed).permutation(n)
+    index = None
+    if points.ndim == 2 and points.shape[1] == 3 and points.dtype.kind == "f":
+        index = _voxel_first_index(np.ascontiguousarray(points), order, voxel_size)
+    if index is None:  # enormous extents, integer input, or more than 3 columns (all are keys)
+        order_ = np.arange(n) if order is None else order
+        keys = voxel_keys(points[order_], voxel_size)
+        keys -= keys.min(axis=0)
+        dims = keys.max(axis=0) + 1
+        if np.prod(dims.astype(np.float64)) < 2**62:
+            flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+            _, first = np.unique(flat, return_index=True)
+        else:
+            _, first = np.unique(keys, axis=0, return_index=True)
+        index = order_[first]
     if snap_to_centre:
         k = voxel_keys(points[index], voxel_size)
         out = (k.astype(np.float64) + 0.5) * voxel_size
@@ -213,7 +298,8 @@ def _build_cell_index(cells: np.ndarray):
 
 
 @nb.njit(cache=True, parallel=True)
-def _radius_search(points, queries, radius, max_nn, seed, lo, dims, keys, start, count, order, out_idx, out_cnt):
+def _radius_search(points, queries, radius, max_nn, seed, qi_offset, lo, dims, keys, start, count, order, out_idx,
+                   out_cnt):
     r2 = radius * radius
     nq = queries.shape[0]
     for qi in nb.prange(nq):
@@ -273,7 +359,7 @@ def _radius_search(points, queries, radius, max_nn, seed, lo, dims, keys, start,
             # deterministic random subset: keep the max_nn smallest hash(seed, query, point),
             # found by one O(m) partition instead of a sort
             hk = np.empty(m, np.uint64)
-            base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi))
+            base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi + qi_offset))
             for s in range(m):
                 hk[s] = _mix64(base ^ np.uint64(buf[s]))
             threshold = np.partition(hk.copy(), max_nn - 1)[max_nn - 1]
@@ -291,12 +377,15 @@ def radius_neighbours(
     radius: float,
     max_nn: int,
     seed: int = 0,
+    index_offset: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """All points within ``radius`` of each query, capped at ``max_nn`` per query.
 
     When a query has more than ``max_nn`` neighbours a seeded pseudo-random subset of
     ``max_nn`` is kept (the reference's random subset), deterministic for ``seed`` and
-    independent of thread count.
+    independent of thread count. The subset of query ``i`` is drawn as that of query
+    ``i + index_offset``, so queries searched in several calls get the subsets one call
+    would give.
 
     Returns ``(index (Q, max_nn) int64, padded with -1; count (Q,) int64)``.
     """
@@ -315,6 +404,6 @@ def radius_neighbours(
     dims = cell.max(axis=0) + 1
     flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     keys, start, count, order = _build_cell_index(flat)
-    _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF,
+    _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF, int(index_offset),
                    lo, dims, keys, start, count, order, out_idx, out_cnt)
     return out_idx, out_cnt

@@ -3,6 +3,13 @@
     SEM -> coloring -> keypoints -> UME descriptors -> d_pF matching -> RTUME
         -> PC-FCHT selection -> ICP refinement
 
+The stages up to the descriptors (and the ICP index) depend on one cloud only: the
+``Registrar`` runs them once per cloud (``prepare``) and keeps them in a
+``PreparedCloud``; a pair then costs matching, estimation, selection and refinement.
+Every random draw comes from a generator seeded by ``(config.seed, stage)``, so a cloud's
+preparation does not depend on which pair it is in, and a pair's result does not depend
+on whether its clouds were prepared beforehand.
+
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean
 of its SEM points; every later stage works in those local frames, and the final transform
 is composed back, T_target_source = T(c_t) T_local T(-c_s). Coordinates 10^6 m from the
@@ -13,6 +20,8 @@ Nothing here reads ground truth or semantic labels.
 
 from __future__ import annotations
 
+import copy
+import threading
 import time
 import warnings
 from contextlib import contextmanager
@@ -31,9 +40,16 @@ from umereg.estimation import rtume
 from umereg.geometry import make_T, translation_T
 from umereg.inputs import as_points
 from umereg.matching import match
-from umereg.refinement import fitness, refine
+from umereg.refinement import IcpCloud, fitness_prepared, prepare_icp, refine_prepared
 from umereg.result import RegistrationResult
-from umereg.selection import FeatureCorrelationScorer, select
+from umereg.selection import (
+    FeatureCorrelationScorer,
+    SelectionSource,
+    SelectionTarget,
+    prepare_selection_source,
+    prepare_selection_target,
+    select,
+)
 from umereg.ume.descriptors import local_ume
 from umereg.ume.distance import grassmann_bases, projection_vectors
 
@@ -71,6 +87,12 @@ class _Timer:
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
         self.cpu_times[name] = self.cpu_times.get(name, 0.0) + time.process_time() - c0
 
+    def merge(self, other: "_Timer") -> None:
+        for name, v in other.timings.items():
+            self.timings[name] = self.timings.get(name, 0.0) + v
+        for name, v in other.cpu_times.items():
+            self.cpu_times[name] = self.cpu_times.get(name, 0.0) + v
+
 
 def check_count(points: np.ndarray, name: str, min_points: int) -> None:
     if len(points) < min_points:
@@ -90,12 +112,129 @@ def check_geometry(points: np.ndarray, name: str, min_extent: float) -> None:
         raise DegenerateInputError(f"{name} cloud is degenerate: all points lie on (or very near) a line")
 
 
-class Pipeline:
+class PreparedCloud:
+    """One cloud processed once: what every pair it takes part in needs from it.
+
+    Made by :meth:`Registrar.prepare`: SEM points and their features, the keypoints (a
+    prefix of one seeded draw) and their UME descriptors with their Grassmann projection
+    vectors, the raw points voxelised and indexed for ICP, and - on first use - its
+    PC-FCHT source / target sides. Descriptors of later keypoints of the draw are
+    computed when a pair first asks for them (:meth:`ensure_keypoints`). All coordinates
+    are in the cloud's local frame ``x_local = x - origin``. Thread-safe.
+    """
+
+    def __init__(self, *, name: str, origin: np.ndarray, points: np.ndarray, features: np.ndarray,
+                 keypoints_drawn: np.ndarray, icp: IcpCloud, coloring: str, config: RegistrationConfig,
+                 n_raw: int, timings: dict[str, float], cpu_times: dict[str, float]):
+        self.name = name
+        self.origin = origin
+        self.points = points
+        self.features = features
+        self.icp = icp
+        self.coloring = coloring
+        self.config = config
+        self.n_raw = n_raw
+        self.timings = timings
+        self.cpu_times = cpu_times
+        self._drawn = keypoints_drawn  # (n_keypoints, 3): the whole seeded draw
+        self.n_described = 0
+        self.keypoints = np.zeros((0, 3))
+        self.keypoint_rank = np.zeros(0, np.int64)  # position of each (valid) keypoint in the draw
+        self.descriptors = np.zeros((0, features.shape[1], 4))
+        self.projections = np.zeros((0, features.shape[1] * (features.shape[1] + 1) // 2), np.float32)
+        self._selection_source: SelectionSource | None = None
+        self._selection_target: SelectionTarget | None = None
+        self._lock = threading.RLock()
+
+    @property
+    def n_keypoints_drawn(self) -> int:
+        return len(self._drawn)
+
+    def __repr__(self) -> str:
+        return (f"PreparedCloud({self.name!r}: {self.n_raw} raw, {len(self.points)} SEM points, "
+                f"{len(self.keypoints)} of {self.n_described} keypoints described, coloring {self.coloring})")
+
+    def ensure_keypoints(self, n: int) -> None:
+        """Describe the first ``n`` keypoints of the draw (those not yet described)."""
+        with self._lock:
+            n = min(int(n), self.n_keypoints_drawn)
+            if n <= self.n_described:
+                return
+            d = self.config.descriptor
+            kp = self._drawn[self.n_described : n]
+            c0 = time.process_time()
+            H, ok = local_ume(self.points, self.features, kp, radius=d.radius, max_nn=d.max_nn, min_nn=d.min_nn,
+                              rank_tol=d.rank_tol, seed=self.config.seed, index_offset=self.n_described)
+            rank = np.arange(self.n_described, n)[ok]
+            v = projection_vectors(grassmann_bases(H[ok])) if ok.any() else self.projections[:0]
+            self.keypoints = np.concatenate([self.keypoints, kp[ok]])
+            self.keypoint_rank = np.concatenate([self.keypoint_rank, rank])
+            self.descriptors = np.concatenate([self.descriptors, H[ok]])
+            self.projections = np.concatenate([self.projections, v])
+            self.n_described = n
+            self.cpu_times["descriptors"] = self.cpu_times.get("descriptors", 0.0) + time.process_time() - c0
+
+    def with_keypoints(self, n: int) -> "PreparedCloud":
+        """The same cloud as if prepared with ``n_keypoints = n`` (n <= the count drawn):
+        the keypoints are a prefix of one seeded draw, so this is exact, not a re-draw.
+        Shares every array (and the lazily built selection sides) with ``self``."""
+        if n > self.n_keypoints_drawn:
+            raise InputError(f"{self.name}: {n} keypoints asked, only {self.n_keypoints_drawn} were drawn")
+        self.ensure_keypoints(n)
+        with self._lock:
+            keep = self.keypoint_rank < n
+            view = copy.copy(self)
+            view.keypoints, view.keypoint_rank = self.keypoints[keep], self.keypoint_rank[keep]
+            view.descriptors, view.projections = self.descriptors[keep], self.projections[keep]
+            view._drawn = self._drawn[:n]
+            view.n_described = n
+            view.config = self.config.with_overrides(**{"keypoints.n_keypoints": n})
+            view._parent = getattr(self, "_parent", self)
+        return view
+
+    def selection_source(self) -> SelectionSource:
+        parent = getattr(self, "_parent", None)
+        if parent is not None:
+            return parent.selection_source()
+        with self._lock:
+            if self._selection_source is None:
+                rng = np.random.default_rng([self.config.seed, _SEL_SOURCE])
+                self._selection_source = prepare_selection_source(self.points, self.features, self.config.selection, rng)
+            return self._selection_source
+
+    def selection_target(self) -> SelectionTarget:
+        parent = getattr(self, "_parent", None)
+        if parent is not None:
+            return parent.selection_target()
+        with self._lock:
+            if self._selection_target is None:
+                rng = np.random.default_rng([self.config.seed, _SEL_TARGET])
+                self._selection_target = prepare_selection_target(self.points, self.features, self.config.selection, rng)
+            return self._selection_target
+
+
+# stream tags of the per-cloud and per-pair random generators (all derived from config.seed)
+_KEYPOINTS, _SEL_SOURCE, _SEL_TARGET, _MATCHING = 0xC0DE, 0x5E15, 0x5E17, 0x3A7C
+
+
+class Registrar:
     """UMERegRobust registration with a fixed config and coloring.
+
+    ``register(source, target)`` is the one call; for many pairs, ``prepare`` each cloud
+    once (SEM, coloring, keypoints, descriptors, ICP index) and pass the
+    :class:`PreparedCloud` objects to ``register`` - a cloud in k pairs is then prepared
+    once, and a pair costs only matching, estimation, selection and refinement.
+
+    Two passes (``keypoints.first_pass > 0``): the pair is first registered with the
+    first ``first_pass`` keypoints and ``matching.first_pass_hypotheses`` hypotheses; when
+    the top hypotheses agree (confidence >= ``selection.accept_confidence``) that answer
+    stands, otherwise the pair is registered again with all ``n_keypoints`` keypoints and
+    ``n_hypotheses`` hypotheses (descriptors of the extra keypoints are computed then).
 
     ``coloring`` may be one Coloring for both clouds or a ``(source, target)`` pair (the
     oracle coloring of the tests needs one pose per cloud). ``None`` picks it from
     ``config.coloring`` (learned weights when installed, else the geometric fallback).
+    Thread-safe: prepared clouds may be shared between threads.
     """
 
     def __init__(self, config: RegistrationConfig, coloring: Coloring | tuple[Coloring, Coloring] | None = None):
@@ -106,9 +245,31 @@ class Pipeline:
         if len(self.colorings) != 2:
             raise InputError("coloring must be one Coloring or a (source, target) pair")
 
-    # ------------------------------------------------------------------ stages
-    def _prepare(self, raw: np.ndarray, name: str, coloring: Coloring, timer: _Timer, seed: int):
+    # ------------------------------------------------------------------ one cloud
+    def prepare(self, cloud: Any, name: str = "cloud", role: str = "source", progress=None) -> PreparedCloud:
+        """Process one cloud (array, path or Open3D cloud) for any number of pairs.
+
+        ``role`` only picks which of a ``(source, target)`` coloring pair colours it.
+        """
+        if isinstance(cloud, PreparedCloud):
+            self._check_compatible(cloud, name)
+            return cloud
+        if role not in ("source", "target"):
+            raise InputError(f"role must be 'source' or 'target', got {role!r}")
+        timer = _Timer(progress)
+        with timer.stage("io"):
+            raw = as_points(cloud, name=name)
+        with _threads(self.config.n_threads):
+            return self._prepare(raw, name, self.colorings[0 if role == "source" else 1], timer)
+
+    def _first_pass(self) -> int:
+        k = self.config.keypoints
+        return k.first_pass if 0 < k.first_pass < k.n_keypoints else 0
+
+    def _prepare(self, raw: np.ndarray, name: str, coloring: Coloring, timer: "_Timer") -> PreparedCloud:
         cfg = self.config
+        seed = cfg.seed
+        n_threads = cfg.n_threads or numba.get_num_threads()
         check_geometry(raw, name, min_extent=cfg.sem.voxel_size)
         with timer.stage("sem"):
             sem_points = equalize(raw, cfg.sem, seed=seed)
@@ -121,80 +282,148 @@ class Pipeline:
             raise ValueError(f"coloring {coloring!r} returned shape {features.shape} for {len(local)} points")
         if not np.all(np.isfinite(features)):
             raise ValueError(f"coloring {getattr(coloring, 'name', coloring)!r} returned non-finite features")
-        return origin, local, features
+        with timer.stage("keypoints"):
+            # a prefix of one seeded permutation: the first n keypoints of a cloud prepared
+            # with more are exactly the keypoints of one prepared with n (with_keypoints)
+            n_kp = min(cfg.keypoints.n_keypoints, len(local))
+            rng = np.random.default_rng([seed, _KEYPOINTS])
+            drawn = local[rng.permutation(len(local))[:n_kp]]
+        with timer.stage("refinement"):
+            icp = prepare_icp(raw - origin, cfg.refinement.voxel_size, n_threads)
+        cloud = PreparedCloud(name=name, origin=origin, points=local, features=features, keypoints_drawn=drawn,
+                              icp=icp, coloring=getattr(coloring, "name", type(coloring).__name__), config=cfg,
+                              n_raw=len(raw), timings={}, cpu_times={})
+        with timer.stage("descriptors"):
+            cloud.ensure_keypoints(self._first_pass() or n_kp)
+        if len(cloud.keypoints) < 1 and cloud.n_described == n_kp:
+            raise DegenerateInputError(
+                f"no keypoint of the {name} cloud has a usable descriptor: it is too sparse or "
+                f"featureless for R = {cfg.descriptor.radius} m"
+            )
+        cloud.timings, cloud.cpu_times = dict(timer.timings), dict(timer.cpu_times)
+        return cloud
 
-    def register(self, source: Any, target: Any, progress=None) -> RegistrationResult:
-        """Register ``source`` into ``target`` (arrays, paths, or Open3D clouds).
+    # ------------------------------------------------------------------ one pair
+    def register(self, source: Any, target: Any, progress=None, diagnostics: bool = False) -> RegistrationResult:
+        """Register ``source`` into ``target`` (arrays, paths, Open3D clouds or
+        :class:`PreparedCloud` objects from :meth:`prepare`).
 
         ``progress``: optional callable, called with each stage's name as it starts.
+        ``result.timings`` holds the seconds of the work done in this call (a prepared
+        cloud's own stage times are in ``result.info["prepare_timings"]``).
+        ``diagnostics=True`` keeps every hypothesis, its scores and its match, and both
+        prepared clouds in ``result.diagnostics`` (for failure analysis).
         """
         cfg = self.config
         timer = _Timer(progress)
         t_start = time.perf_counter()
-        rng = np.random.default_rng(cfg.seed)
-        with timer.stage("io"):
-            src_raw = as_points(source, name="source")
-            tgt_raw = as_points(target, name="target")
-        info: dict[str, Any] = {"n_raw": [len(src_raw), len(tgt_raw)]}
         with _threads(cfg.n_threads):
             n_threads = cfg.n_threads or numba.get_num_threads()
-            c_s, src, f_s = self._prepare(src_raw, "source", self.colorings[0], timer, cfg.seed)
-            c_t, tgt, f_t = self._prepare(tgt_raw, "target", self.colorings[1], timer, cfg.seed + 1)
-            if f_s.shape[1] != f_t.shape[1]:
+            prepared = []
+            for cloud, name, coloring in ((source, "source", self.colorings[0]), (target, "target", self.colorings[1])):
+                if isinstance(cloud, PreparedCloud):
+                    self._check_compatible(cloud, name)
+                    prepared.append(cloud)
+                else:
+                    ct = _Timer(progress)
+                    with ct.stage("io"):
+                        raw = as_points(cloud, name=name)
+                    prepared.append(self._prepare(raw, name, coloring, ct))
+                    timer.merge(ct)
+            src, tgt = prepared
+            if src.features.shape[1] != tgt.features.shape[1]:
                 raise ValueError("source and target colorings have different feature dimensions")
-            info.update(n_sem=[len(src), len(tgt)], coloring=[getattr(c, "name", type(c).__name__) for c in self.colorings])
-
-            with timer.stage("keypoints"):
-                n_kp = min(cfg.keypoints.n_keypoints, len(src), len(tgt))
-                kp_s = src[rng.choice(len(src), n_kp, replace=False)]
-                kp_t = tgt[rng.choice(len(tgt), n_kp, replace=False)]
-            with timer.stage("descriptors"):
-                d = cfg.descriptor
-                H_s, ok_s = local_ume(src, f_s, kp_s, radius=d.radius, max_nn=d.max_nn, min_nn=d.min_nn,
-                                      rank_tol=d.rank_tol, seed=cfg.seed)
-                H_t, ok_t = local_ume(tgt, f_t, kp_t, radius=d.radius, max_nn=d.max_nn, min_nn=d.min_nn,
-                                      rank_tol=d.rank_tol, seed=cfg.seed + 1)
-                kp_s, H_s = kp_s[ok_s], H_s[ok_s]
-                kp_t, H_t = kp_t[ok_t], H_t[ok_t]
-                info["n_keypoints"] = [int(ok_s.sum()), int(ok_t.sum())]
-                if len(H_s) < 1 or len(H_t) < 1:
+            info: dict[str, Any] = {
+                "n_raw": [src.n_raw, tgt.n_raw], "n_sem": [len(src.points), len(tgt.points)],
+                "prepare_timings": [src.timings, tgt.timings],
+            }
+            first = self._first_pass()
+            passes = []
+            if first:
+                passes.append(self._pair(src.with_keypoints(first), tgt.with_keypoints(first),
+                                         cfg.matching.first_pass_hypotheses, timer, n_threads))
+            if not passes or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence:
+                n = cfg.keypoints.n_keypoints
+                with timer.stage("descriptors"):
+                    s_full, t_full = src.with_keypoints(min(n, src.n_keypoints_drawn)), \
+                        tgt.with_keypoints(min(n, tgt.n_keypoints_drawn))
+                if len(s_full.keypoints) < 1 or len(t_full.keypoints) < 1:
                     raise DegenerateInputError(
-                        f"no keypoint has a usable descriptor (valid: source {len(H_s)}, target {len(H_t)}): "
-                        f"the clouds are too sparse or featureless for R = {d.radius} m"
-                    )
-                v_s = projection_vectors(grassmann_bases(H_s))
-                v_t = projection_vectors(grassmann_bases(H_t))
-            with timer.stage("matching"):
-                m = cfg.matching
-                if m.method == "hungarian" and len(v_s) * len(v_t) > 25_000_000:
-                    warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=2)
-                i_s, i_t, d_pf = match(v_s, v_t, method=m.method, n=m.n_hypotheses, temperature=m.temperature,
-                                       chunk_size=m.chunk_size, precision=m.precision, rng=rng)
-                if len(i_s) == 0:
-                    raise DegenerateInputError("no descriptor matches: nothing to hypothesise from")
-            with timer.stage("estimation"):
-                R, t = rtume(H_s[i_s], H_t[i_t], kp_s[i_s], kp_t[i_t])
-            with timer.stage("selection"):
-                scorer = FeatureCorrelationScorer(src, f_s, tgt, f_t, cfg.selection, rng)
-                chosen = select(scorer, R, t)
-                T_local_coarse = make_T(R[chosen.best], t[chosen.best])
+                        f"no keypoint has a usable descriptor (valid: source {len(s_full.keypoints)}, target "
+                        f"{len(t_full.keypoints)}): the clouds are too sparse or featureless for "
+                        f"R = {cfg.descriptor.radius} m")
+                passes.append(self._pair(s_full, t_full, cfg.matching.n_hypotheses, timer, n_threads))
+            p = passes[-1]
+            info["passes"] = len(passes)
+            info["n_keypoints"] = p["n_keypoints"]
             with timer.stage("refinement"):
-                T_local = refine(src_raw - c_s, tgt_raw - c_t, T_local_coarse, cfg.refinement, n_threads)
-                fit = fitness(src_raw - c_s, tgt_raw - c_t, T_local, cfg.refinement.voxel_size,
-                              cfg.refinement.max_correspondence)
+                T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
+                fit = fitness_prepared(src.icp, tgt.icp, T_local, cfg.refinement.max_correspondence, n_threads)
 
-        compose = lambda T: translation_T(c_t) @ T @ translation_T(-c_s)  # noqa: E731
+        compose = lambda T: translation_T(tgt.origin) @ T @ translation_T(-src.origin)  # noqa: E731
         timer.timings["total"] = time.perf_counter() - t_start
-        info["match_dpf_median"] = float(np.median(d_pf))
+        chosen = p["chosen"]
+        info["match_dpf_median"] = float(np.median(p["d_pf"]))
         info["cpu_times"] = timer.cpu_times
-        info["coloring"] = getattr(self.colorings[0], "name", type(self.colorings[0]).__name__)
+        info["coloring"] = src.coloring
+        diag = None
+        if diagnostics:
+            diag = {"R": p["R"], "t": p["t"], "scores": chosen.scores, "refined": chosen.refined,
+                    "match_source": p["i_s"], "match_target": p["i_t"], "match_dpf": p["d_pf"],
+                    "source": p["source"], "target": p["target"], "T_local_coarse": p["T_local_coarse"],
+                    "T_local": T_local, "passes": passes}
         return RegistrationResult(
             T_target_source=compose(T_local),
-            T_target_source_coarse=compose(T_local_coarse),
+            T_target_source_coarse=compose(p["T_local_coarse"]),
             score=float(chosen.scores[chosen.best]),
             confidence=float(chosen.confidence),
-            n_hypotheses=int(len(R)),
+            n_hypotheses=int(sum(len(q["R"]) for q in passes)),
             timings=timer.timings,
             fitness=fit,
             info=info,
+            diagnostics=diag,
         )
+
+    def _pair(self, src: PreparedCloud, tgt: PreparedCloud, n_hypotheses: int, timer: "_Timer",
+              n_threads: int) -> dict[str, Any]:
+        """Matching, estimation and selection of one pass; the coarse answer."""
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, _MATCHING, len(src.keypoints), len(tgt.keypoints)])
+        with timer.stage("matching"):
+            m = cfg.matching
+            if m.method == "hungarian" and len(src.projections) * len(tgt.projections) > 25_000_000:
+                warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=3)
+            i_s, i_t, d_pf = match(src.projections, tgt.projections, method=m.method, n=n_hypotheses,
+                                   temperature=m.temperature, chunk_size=m.chunk_size, precision=m.precision, rng=rng)
+            if len(i_s) == 0:
+                raise DegenerateInputError("no descriptor matches: nothing to hypothesise from")
+        with timer.stage("estimation"):
+            R, t = rtume(src.descriptors[i_s], tgt.descriptors[i_t], src.keypoints[i_s], tgt.keypoints[i_t])
+        with timer.stage("selection"):
+            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(), tgt.selection_target(), cfg.selection)
+            chosen = select(scorer, R, t)
+        return {"R": R, "t": t, "i_s": i_s, "i_t": i_t, "d_pf": d_pf, "chosen": chosen, "source": src, "target": tgt,
+                "T_local_coarse": make_T(R[chosen.best], t[chosen.best]),
+                "n_keypoints": [len(src.keypoints), len(tgt.keypoints)]}
+
+    def _check_compatible(self, cloud: PreparedCloud, name: str) -> None:
+        mine, theirs = _preparation_fields(self.config), _preparation_fields(cloud.config)
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+            raise InputError(f"the prepared {name} cloud was made with other settings ({', '.join(diff)}); "
+                             "prepare it with this Registrar")
+
+
+def _preparation_fields(cfg: RegistrationConfig) -> dict[str, Any]:
+    """The config fields a PreparedCloud depends on (the rest act per pair). The keypoint
+    count is not among them: a cloud describes more keypoints of its draw on demand."""
+    sel = cfg.selection
+    return {
+        "seed": cfg.seed, "min_points": cfg.min_points, "sem": cfg.sem, "coloring": cfg.coloring,
+        "descriptor": cfg.descriptor, "refinement.voxel_size": cfg.refinement.voxel_size,
+        "selection.prepare": (sel.source_voxel, sel.target_voxel, sel.field_cell, sel.n_points, sel.k, sel.sigma,
+                              sel.variation_k),
+    }
+
+
+Pipeline = Registrar  # the name used before prepared clouds existed

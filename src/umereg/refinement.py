@@ -4,41 +4,59 @@ Point-to-point ICP as the reference (max correspondence 0.2 m, up to 200 iterati
 the raw scans voxelised at 0.3 m), through small_gicp's C++ implementation. By default two
 wider stages (1.5 m, then 0.6 m) run first, so that a hypothesis a few degrees / metres
 off still converges; ``coarse_correspondences=()`` gives the reference's single stage.
+
+Each cloud is voxelised and gets its kd-tree once (:func:`prepare_icp`); every stage, the
+fitness and every pair the cloud takes part in reuse them.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import small_gicp
 
 from umereg.config import RefinementConfig
-from umereg.geometry import KDTree, transform_points, voxel_downsample
+from umereg.geometry import transform_points, voxel_downsample
 
 
-def refine(
-    source_points: np.ndarray,
-    target_points: np.ndarray,
+@dataclass
+class IcpCloud:
+    """A cloud voxelised for ICP, with its small_gicp point cloud and kd-tree."""
+
+    points: np.ndarray  # (n, 3) float64, the voxelised points
+    cloud: small_gicp.PointCloud
+    tree: small_gicp.KdTree
+
+
+def prepare_icp(points: np.ndarray, voxel_size: float, n_threads: int = 1) -> IcpCloud:
+    """Voxelise ``points`` at ``voxel_size`` (first point per voxel) and index them."""
+    vox, _ = voxel_downsample(points, voxel_size)
+    vox = np.ascontiguousarray(vox, dtype=np.float64)
+    cloud = small_gicp.PointCloud(vox)
+    return IcpCloud(vox, cloud, small_gicp.KdTree(cloud, num_threads=max(1, n_threads)))
+
+
+def refine_prepared(
+    source: IcpCloud,
+    target: IcpCloud,
     T_target_source_init: np.ndarray,
     config: RefinementConfig,
     n_threads: int = 1,
 ) -> np.ndarray:
-    """Refined 4x4 ``T_target_source`` (the initial one when ``config.method == 'none'``)."""
+    """Refined 4x4 ``T_target_source`` from prepared clouds (the initial one for ``method='none'``)."""
     T0 = np.asarray(T_target_source_init, dtype=np.float64)
     if config.method == "none":
         return T0.copy()
-    src, _ = voxel_downsample(source_points, config.voxel_size)
-    tgt, _ = voxel_downsample(target_points, config.voxel_size)
-    tgt = np.ascontiguousarray(tgt, dtype=np.float64)
-    src = np.ascontiguousarray(src, dtype=np.float64)
     T = T0.copy()
     stages = [d for d in config.coarse_correspondences if d > config.max_correspondence]
     for distance in [*stages, config.max_correspondence]:
         result = small_gicp.align(
-            tgt,
-            src,
+            target.cloud,
+            source.cloud,
+            target.tree,
             T,
             registration_type="ICP",
-            downsampling_resolution=config.voxel_size,
             max_correspondence_distance=distance,
             max_iterations=config.max_iterations,
             num_threads=max(1, n_threads),
@@ -49,9 +67,31 @@ def refine(
     return T
 
 
-def fitness(source_points: np.ndarray, target_points: np.ndarray, T_target_source: np.ndarray, voxel: float, max_distance: float) -> float:
+def fitness_prepared(source: IcpCloud, target: IcpCloud, T_target_source: np.ndarray, max_distance: float,
+                     n_threads: int = 1) -> float:
+    """Share of the voxelised source points with a target point within ``max_distance`` after T."""
+    moved = np.ascontiguousarray(transform_points(T_target_source, source.points), dtype=np.float64)
+    _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=max(1, n_threads))
+    return float(np.mean(np.sqrt(np.asarray(sq)) <= max_distance))
+
+
+def refine(
+    source_points: np.ndarray,
+    target_points: np.ndarray,
+    T_target_source_init: np.ndarray,
+    config: RefinementConfig,
+    n_threads: int = 1,
+) -> np.ndarray:
+    """Refined 4x4 ``T_target_source`` of two raw clouds (prepares both, then refines)."""
+    if config.method == "none":
+        return np.asarray(T_target_source_init, dtype=np.float64).copy()
+    return refine_prepared(prepare_icp(source_points, config.voxel_size, n_threads),
+                           prepare_icp(target_points, config.voxel_size, n_threads),
+                           T_target_source_init, config, n_threads)
+
+
+def fitness(source_points: np.ndarray, target_points: np.ndarray, T_target_source: np.ndarray, voxel: float,
+            max_distance: float) -> float:
     """Share of voxelised source points with a target point within ``max_distance`` after T."""
-    src, _ = voxel_downsample(source_points, voxel)
-    tgt, _ = voxel_downsample(target_points, voxel)
-    d, _ = KDTree(tgt).nearest(transform_points(T_target_source, src))
-    return float(np.mean(d <= max_distance))
+    return fitness_prepared(prepare_icp(source_points, voxel), prepare_icp(target_points, voxel), T_target_source,
+                            max_distance)

@@ -38,6 +38,9 @@ class RegistrationResult:
         ``refinement.max_correspondence`` after the final transform.
     info:
         Extra diagnostics (counts of points per stage, coloring used, ...).
+    diagnostics:
+        Only with ``register(..., diagnostics=True)``: every hypothesis (local frames),
+        its scores and match, and the prepared clouds. Not part of ``to_dict``.
     """
 
     T_target_source: np.ndarray
@@ -48,6 +51,7 @@ class RegistrationResult:
     timings: dict[str, float] = field(default_factory=dict)
     fitness: float = float("nan")
     info: dict[str, Any] = field(default_factory=dict)
+    diagnostics: dict[str, Any] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (the CLI's ``--json`` object)."""

@@ -10,7 +10,7 @@ at ``target_voxel``; each cut at random to ``n_points``.
 
 On the CPU exact k-NN queries for n_hypotheses x n_points points dominate (25 M queries,
 ~60 s here), so scoring runs coarse-to-fine. Coarse: the kernel sum is precomputed once
-as a field F on the cells (size ``target_voxel``) within one cell of the target points,
+as a field F on the cells (size ``field_cell``) within one cell of the target points,
 and every hypothesis is scored on ``coarse_points`` source points by one hash lookup each
 (points farther from the target surface score 0). Fine: the best ``refine_top`` are
 rescored exactly as above with all ``n_points``; the selection is the argmax of that.
@@ -149,8 +149,84 @@ class SelectionResult:
     confidence: float
 
 
+@dataclass
+class SelectionSource:
+    """A cloud prepared as the source side of PC-FCHT (independent of the other cloud)."""
+
+    points: np.ndarray  # (n, 3) voxelised at source_voxel, cut to n_points
+    features: np.ndarray  # (n, M) float64, raw
+    weights: np.ndarray  # (n,) local feature variation w(p)
+    order: np.ndarray  # (n,) fixed random order: the coarse subset is a prefix of the fine set
+
+
+@dataclass
+class SelectionTarget:
+    """A cloud prepared as the target side: its kd-tree and the kernel field split as
+    F(c) = F1(c) - mu F0(c), so the pair's feature mean mu enters at pair time only."""
+
+    points: np.ndarray
+    features: np.ndarray
+    weights: np.ndarray
+    tree: KDTree
+    field_weighted: np.ndarray  # F1 (C, M) = sum kappa w f
+    field_mass: np.ndarray  # F0 (C,) = sum kappa w
+    field_table: tuple[np.ndarray, np.ndarray]
+    field_lo: np.ndarray
+    field_dims: np.ndarray
+
+
+def _cut(points: np.ndarray, voxel: float, n_points: int, rng: np.random.Generator):
+    pts, idx = voxel_downsample(points, voxel, seed=int(rng.integers(2**31)))
+    if len(idx) > n_points:
+        keep = rng.choice(len(idx), n_points, replace=False)
+        pts, idx = pts[keep], idx[keep]
+    return pts, idx
+
+
+def prepare_selection_source(points: np.ndarray, features: np.ndarray, config: SelectionConfig,
+                             rng: np.random.Generator) -> SelectionSource:
+    src, si = _cut(points, config.source_voxel, config.n_points, rng)
+    fs = np.asarray(features[si], dtype=np.float64)
+    ws = local_variation_weights(src, fs, config.variation_k)
+    return SelectionSource(src, fs, ws, rng.permutation(len(src)))
+
+
+def prepare_selection_target(points: np.ndarray, features: np.ndarray, config: SelectionConfig,
+                             rng: np.random.Generator) -> SelectionTarget:
+    """Target points, weights, kd-tree and the kernel field F on the cells within one cell
+    of a target point (cell = field_cell): F(c) = sum over the k-NN q of the cell centre
+    of kappa(||c - q||) f~(q). Elsewhere F is taken as 0: a point that far from the target
+    surface contributes little and only noise."""
+    tgt, ti = _cut(points, config.target_voxel, config.n_points, rng)
+    ft = np.asarray(features[ti], dtype=np.float64)
+    wt = local_variation_weights(tgt, ft, config.variation_k)
+    tree = KDTree(tgt)
+    g = config.field_cell
+    base = np.floor(tgt / g).astype(np.int64)
+    lo = base.min(axis=0) - 2
+    dims = base.max(axis=0) - lo + 3
+    rel = base - lo
+    key0 = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    key_offsets = (offsets[:, 0] * dims[1] + offsets[:, 1]) * dims[2] + offsets[:, 2]
+    keys = np.unique((key0[:, None] + key_offsets[None]).ravel())
+    cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], axis=1) + lo
+    k = min(config.k, len(tgt))
+    dist, idx = tree.knn((cells + 0.5) * g, k)
+    # F1 from the weighted features, F0 from the weights alone (one extra column)
+    wf = np.ascontiguousarray(np.concatenate([ft * wt[:, None], wt[:, None]], axis=1))
+    field = np.zeros((len(keys), wf.shape[1]))
+    _kernel_field(dist, idx, wf, float(config.sigma), field)
+    return SelectionTarget(tgt, ft, wt, tree, field[:, :-1], field[:, -1], _build_hash(keys), lo, dims)
+
+
 class FeatureCorrelationScorer:
-    """Prepared PC-FCHT scorer for one pair (target tree and weighted features built once)."""
+    """PC-FCHT scorer of one pair: features centred by their mean over both clouds and
+    weighted by the local feature variation, f~ = w (f - mu).
+
+    Build it from raw arrays (prepares both sides), or with :meth:`from_prepared` from a
+    :class:`SelectionSource` and a :class:`SelectionTarget` prepared once per cloud.
+    """
 
     def __init__(
         self,
@@ -161,61 +237,43 @@ class FeatureCorrelationScorer:
         config: SelectionConfig,
         rng: np.random.Generator,
     ):
-        self.config = config
-        src, si = voxel_downsample(source_points, config.source_voxel, seed=int(rng.integers(2**31)))
-        tgt, ti = voxel_downsample(target_points, config.target_voxel, seed=int(rng.integers(2**31)))
-        if len(si) > config.n_points:
-            keep = rng.choice(len(si), config.n_points, replace=False)
-            src, si = src[keep], si[keep]
-        if len(ti) > config.n_points:
-            keep = rng.choice(len(ti), config.n_points, replace=False)
-            tgt, ti = tgt[keep], ti[keep]
-        fs = np.asarray(source_features[si], dtype=np.float64)
-        ft = np.asarray(target_features[ti], dtype=np.float64)
-        mu = np.concatenate([fs, ft]).mean(axis=0)
-        ws = local_variation_weights(src, fs, config.variation_k)
-        wt = local_variation_weights(tgt, ft, config.variation_k)
-        self.source_points = src
-        self.source_features = (fs - mu) * ws[:, None]
-        self.target_features = (ft - mu) * wt[:, None]
-        self.target_tree = KDTree(tgt)
-        # a fixed random order, so the coarse subset is a prefix of the fine set
-        self.order = rng.permutation(len(src))
-        self._build_field(tgt)
+        src = prepare_selection_source(source_points, source_features, config, rng)
+        tgt = prepare_selection_target(target_points, target_features, config, rng)
+        self._init(src, tgt, config)
 
-    def _build_field(self, tgt: np.ndarray) -> None:
-        """F(c) = sum over the k-NN q of cell centre c of kappa(||c - q||) f~(q), on the cells
-        within one cell of a target point (cell = target_voxel). Elsewhere F is taken as 0:
-        a point that far from the target surface contributes little and only noise."""
-        cfg = self.config
-        g = cfg.target_voxel
-        base = np.floor(tgt / g).astype(np.int64)
-        lo = base.min(axis=0) - 2
-        dims = base.max(axis=0) - lo + 3
-        rel = base - lo
-        key0 = (rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2]
-        offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-        key_offsets = (offsets[:, 0] * dims[1] + offsets[:, 1]) * dims[2] + offsets[:, 2]
-        keys = np.unique((key0[:, None] + key_offsets[None]).ravel())
-        cells = np.stack([keys // (dims[1] * dims[2]), (keys // dims[2]) % dims[1], keys % dims[2]], axis=1) + lo
-        k = min(cfg.k, len(self.target_features))
-        dist, idx = self.target_tree.knn((cells + 0.5) * g, k)
-        field = np.zeros((len(keys), self.target_features.shape[1]))
-        _kernel_field(dist, idx, self.target_features, float(cfg.sigma), field)
-        self.field = field.astype(np.float32)
-        self.field_table = _build_hash(keys)
-        self.field_lo, self.field_dims = lo, dims
+    @classmethod
+    def from_prepared(cls, source: SelectionSource, target: SelectionTarget,
+                      config: SelectionConfig) -> "FeatureCorrelationScorer":
+        self = cls.__new__(cls)
+        self._init(source, target, config)
+        return self
+
+    def _init(self, src: SelectionSource, tgt: SelectionTarget, config: SelectionConfig) -> None:
+        self.config = config
+        mu = (src.features.sum(axis=0) + tgt.features.sum(axis=0)) / (len(src.features) + len(tgt.features))
+        self.source_points = src.points
+        self.source_features = (src.features - mu) * src.weights[:, None]
+        self.target_features = (tgt.features - mu) * tgt.weights[:, None]
+        self.target_tree = tgt.tree
+        self.order = src.order
+        self.field = (tgt.field_weighted - tgt.field_mass[:, None] * mu[None]).astype(np.float32)
+        self.field_table = tgt.field_table
+        self.field_lo, self.field_dims = tgt.field_lo, tgt.field_dims
 
     def score_field(self, R: np.ndarray, t: np.ndarray, n_points: int | None = None) -> np.ndarray:
         """Fast approximate scores (H,) from the precomputed field (one hash lookup per point)."""
         n = len(self.order) if n_points is None else min(n_points, len(self.order))
         sel = self.order[:n]
+        # visit the points in voxel order: a hypothesis then moves neighbours into
+        # neighbouring cells one after another, which keeps the field lookups in cache
+        key = np.floor(self.source_points[sel] / self.config.field_cell).astype(np.int64)
+        sel = sel[np.lexsort((key[:, 2], key[:, 1], key[:, 0]))]
         out = np.zeros(len(R))
         _field_correlation(
             np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
             np.ascontiguousarray(self.source_points[sel]),
             np.ascontiguousarray(self.source_features[sel], dtype=np.float32),
-            *self.field_table, self.field, float(self.config.target_voxel), self.field_lo, self.field_dims, out,
+            *self.field_table, self.field, float(self.config.field_cell), self.field_lo, self.field_dims, out,
         )
         return out
 

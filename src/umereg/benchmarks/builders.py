@@ -103,6 +103,15 @@ class ScanCache:
         d, _ = tree.nearest(transform_points(T, s))
         return float(np.mean(d <= radius))
 
+    def overlap_file(self, source_file: str | Path, seq: str, tgt: int, T: np.ndarray, radius: float = 0.6) -> float:
+        """Overlap of a source scan file (not one of the sequence's frames) with frame ``tgt``."""
+        s = voxel_downsample(read_points_file(source_file), self.voxel)[0]
+        _, tree = self.get(seq, tgt)
+        if len(s) == 0:
+            return 0.0
+        d, _ = tree.nearest(transform_points(T, s))
+        return float(np.mean(d <= radius))
+
 
 # --------------------------------------------------------------------------- pairs
 
@@ -115,11 +124,15 @@ class BuiltPair:
     T_target_source: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
     source_transform: np.ndarray | None = None
+    # a source scan written for this pair (e.g. a tilted or FOV-limited sweep of the
+    # source frame) instead of the sequence's own scan file; ``id_suffix`` tags its id
+    source_file: Path | None = None
+    id_suffix: str = ""
 
     @property
     def id(self) -> str:
         base = f"{self.sequence}/{self.source_frame:06d}-{self.target_frame:06d}"
-        return base + ("+rot" if self.source_transform is not None else "")
+        return base + ("+rot" if self.source_transform is not None else "") + self.id_suffix
 
 
 def _valid_frames(odo: KittiOdometry, seq: str) -> np.ndarray:
@@ -349,6 +362,9 @@ def add_overlaps(pairs: list[BuiltPair], cache: ScanCache, radius: float = 0.6) 
             T = p.T_target_source @ p.source_transform
         else:
             T = p.T_target_source
+        if p.source_file is not None:
+            p.metadata["overlap"] = round(cache.overlap_file(p.source_file, p.sequence, p.target_frame, T, radius), 4)
+            continue
         p.metadata["overlap"] = round(cache.overlap(p.sequence, p.source_frame, p.target_frame, T, radius), 4)
 
 
@@ -374,7 +390,7 @@ def write_benchmark(
     records, rows = [], []
     seen: dict[str, int] = {}
     for p in pairs:
-        src = rel(odo.scan_path(p.sequence, p.source_frame))
+        src = rel(p.source_file if p.source_file is not None else odo.scan_path(p.sequence, p.source_frame))
         tgt = rel(odo.scan_path(p.sequence, p.target_frame))
         md = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in p.metadata.items()}
         pid = p.id

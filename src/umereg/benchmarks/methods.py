@@ -19,11 +19,14 @@ Built in:
 * ``umereg`` — the UMERegRobust pipeline (``umereg.Pipeline``); options ``preset``,
   ``coloring`` (auto | geometric | learned), ``overrides`` (config fields).
 * ``fpfh-ransac`` — FPFH + RANSAC + ICP with Open3D (``pip install 'umereg[open3d]'``).
+* ``kiss-matcher`` — KISS-Matcher (Lim et al., ICRA 2025: Faster-PFH, ROBIN graph pruning,
+  GNC solver) + point-to-point ICP with small_gicp (``pip install 'umereg[kiss]'``).
 * ``identity`` — returns the identity (for tests and as a floor).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -205,9 +208,12 @@ def _fpfh_resolve(options: dict[str, Any]) -> dict[str, Any]:
 def _open3d():
     try:
         import open3d as o3d
-    except ImportError as exc:
+    except (ImportError, OSError) as exc:
+        hint = ""
+        if "libusb" in str(exc):  # open3d(-cpu) 0.20 wheels link the system's libusb-1.0
+            hint = "; open3d 0.20 needs the system's libusb-1.0 (apt-get install libusb-1.0-0), or pip install 'open3d-cpu<0.20'"
         raise InputError(
-            f"the fpfh-ransac baseline needs Open3D: pip install 'umereg[open3d]' (import failed: {exc})"
+            f"the fpfh-ransac baseline needs Open3D: pip install 'umereg[open3d]' (import failed: {exc}){hint}"
         ) from None
     return o3d
 
@@ -230,7 +236,8 @@ def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]
     p = options
     reg = o3d.pipelines.registration
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
+    cpu: dict[str, float] = {}
+    t0, c0 = time.perf_counter(), time.process_time()
 
     def prep(points: np.ndarray):
         pts = voxel_downsample(points, p["voxel"])[0]
@@ -243,6 +250,7 @@ def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]
     ps, pcs, fs = prep(source)
     pt, pct, ft = prep(target)
     timings["features"] = time.perf_counter() - t0
+    cpu["features"] = time.process_time() - c0
 
     corr = None
     if p["inlier_ratio"]:  # putative mutual nearest neighbours in feature space
@@ -251,8 +259,9 @@ def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]
         mutual = np.nonzero(nn_ts[nn_st] == np.arange(len(Fs)))[0]
         corr = (ps[mutual], pt[nn_st[mutual]])
         timings["matching"] = time.perf_counter() - t0 - timings["features"]
+        cpu["matching"] = time.process_time() - c0 - cpu["features"]
 
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     if hasattr(o3d.utility, "random") and hasattr(o3d.utility.random, "seed"):
         o3d.utility.random.seed(int(p["seed"]))
     d = p["ransac_distance"]
@@ -264,15 +273,18 @@ def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]
         reg.RANSACConvergenceCriteria(p["max_iterations"], p["confidence"]),
     )
     timings["ransac"] = time.perf_counter() - t1
+    cpu["ransac"] = time.process_time() - c1
     T_coarse = np.asarray(res.transformation, dtype=np.float64).copy()
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     T = T_coarse.copy()
     for dist in p["icp_distances"]:
         icp = reg.registration_icp(pcs, pct, dist, T, reg.TransformationEstimationPointToPoint(False),
                                    reg.ICPConvergenceCriteria(max_iteration=p["icp_iterations"]))
         T = np.asarray(icp.transformation, dtype=np.float64).copy()
     timings["refinement"] = time.perf_counter() - t2
+    cpu["refinement"] = time.process_time() - c2
     timings["total"] = time.perf_counter() - t0
+    cpu["total"] = time.process_time() - c0
     extras = {
         "T_coarse": T_coarse,
         "ransac_fitness": float(res.fitness),
@@ -280,7 +292,174 @@ def _fpfh_ransac(source: np.ndarray, target: np.ndarray, options: dict[str, Any]
         "fitness": float(icp.fitness) if p["icp_distances"] else float(res.fitness),
         "n_points": [int(len(ps)), int(len(pt))],
         "timings": timings,
+        "cpu_times": cpu,
     }
+    if corr is not None:
+        extras["correspondences"] = corr
+    return T, extras
+
+
+# --------------------------------------------------------------------------- KISS-Matcher + ICP
+
+
+KISS_DEFAULTS: dict[str, dict[str, Any]] = {
+    # outdoors the library's default voxel (KISSMatcherConfig(voxel_size=0.3)); indoor/object as fpfh-ransac
+    "outdoor": {"voxel": 0.3},
+    "indoor": {"voxel": 0.05},
+    "object": {"voxel": 0.005},
+}
+
+KISS_ICP_TYPES = ("ICP", "PLANE_ICP", "GICP", "VGICP")
+
+
+@dataclass
+class KissParams:
+    voxel: float = 0.3
+    use_quatro: bool = False  # KISS-Matcher's yaw-only solver (vehicles on a plane); off: full 3-D rotation
+    num_max_corr: int = 5000
+    normal_r_gain: float = 3.0  # normal radius = gain x voxel (KISS-Matcher's defaults)
+    fpfh_r_gain: float = 5.0
+    robin_noise_bound_gain: float = 1.0
+    solver_noise_bound_gain: float = 0.75
+    thr_linearity: float = 1.0
+    # ICP refinement with small_gicp, as umereg's: on the scans voxelised at icp_voxel, stages
+    # (5, 2, 2/3) x voxel = (1.5, 0.6, 0.2) m outdoors; () = no refinement (KISS-Matcher alone)
+    icp_distances: tuple[float, ...] | None = None
+    icp_voxel: float | None = None  # default: voxel
+    icp_iterations: int = 200
+    icp_type: str = "ICP"
+    inlier_ratio: bool | None = None  # report the putative matches; default: indoor only
+    seed: int = 0  # unused (KISS-Matcher is deterministic); kept so --seed is accepted
+
+    def resolved(self) -> dict[str, Any]:
+        v = float(self.voxel)
+        if not v > 0:
+            raise ValueError(f"voxel must be > 0, got {v}")
+        icp_type = str(self.icp_type).upper()
+        if icp_type not in KISS_ICP_TYPES:
+            raise ValueError(f"icp_type must be one of {', '.join(KISS_ICP_TYPES)}, got {self.icp_type!r}")
+        dists = (5 * v, 2 * v, 2 * v / 3) if self.icp_distances is None else self.icp_distances
+        return {
+            "voxel": v,
+            "use_quatro": bool(self.use_quatro),
+            "num_max_corr": int(self.num_max_corr),
+            "normal_r_gain": float(self.normal_r_gain),
+            "fpfh_r_gain": float(self.fpfh_r_gain),
+            "robin_noise_bound_gain": float(self.robin_noise_bound_gain),
+            "solver_noise_bound_gain": float(self.solver_noise_bound_gain),
+            "thr_linearity": float(self.thr_linearity),
+            "icp_distances": [round(float(x), 9) for x in dists],
+            "icp_voxel": float(self.icp_voxel or v),
+            "icp_iterations": int(self.icp_iterations),
+            "icp_type": icp_type,
+            "inlier_ratio": bool(self.inlier_ratio),
+            "seed": int(self.seed),
+        }
+
+
+def _kiss_resolve(options: dict[str, Any]) -> dict[str, Any]:
+    preset = options.get("preset") or "outdoor"
+    if preset not in KISS_DEFAULTS:
+        raise InputError(f"kiss-matcher: unknown preset {preset!r}; choose one of {', '.join(KISS_DEFAULTS)}")
+    params = dict(KISS_DEFAULTS[preset])
+    over = dict(options.get("overrides") or {})
+    known = set(KissParams.__dataclass_fields__)
+    bad = [k for k in over if k not in known]
+    if bad:
+        raise InputError(f"kiss-matcher: unknown option(s) {bad}; known: {', '.join(sorted(known))}")
+    params.update(over)
+    if "seed" in options and options["seed"] is not None:
+        params["seed"] = int(options["seed"])
+    if params.get("inlier_ratio") is None:
+        params["inlier_ratio"] = preset == "indoor"
+    if isinstance(params.get("icp_distances"), (int, float)):
+        params["icp_distances"] = (float(params["icp_distances"]),)
+    try:
+        return {"preset": preset, **KissParams(**params).resolved()}
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"kiss-matcher: bad option ({exc})") from None
+
+
+def _kiss_matcher():
+    try:
+        import kiss_matcher
+    except (ImportError, OSError) as exc:
+        raise InputError(
+            f"the kiss-matcher baseline needs the KISS-Matcher package: pip install 'umereg[kiss]' (import failed: {exc})"
+        ) from None
+    return kiss_matcher
+
+
+def _kiss(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> tuple[np.ndarray, dict]:
+    """KISS-Matcher's global estimate, then multi-stage ICP (small_gicp) from it."""
+    km = _kiss_matcher()
+    p = options
+    n_threads = max(1, int(options.get("n_threads") or 0) or (os.cpu_count() or 1))
+    timings: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    t0, c0 = time.perf_counter(), time.process_time()
+    src32 = np.ascontiguousarray(np.asarray(source)[:, :3], dtype=np.float32)
+    tgt32 = np.ascontiguousarray(np.asarray(target)[:, :3], dtype=np.float32)
+    cfg = km.KISSMatcherConfig(
+        voxel_size=p["voxel"], use_voxel_sampling=True, use_quatro=p["use_quatro"], thr_linearity=p["thr_linearity"],
+        num_max_corr=p["num_max_corr"], normal_r_gain=p["normal_r_gain"], fpfh_r_gain=p["fpfh_r_gain"],
+        robin_noise_bound_gain=p["robin_noise_bound_gain"], solver_noise_bound_gain=p["solver_noise_bound_gain"],
+    )
+    matcher = km.KISSMatcher(cfg)
+    sol = matcher.estimate(src32, tgt32)
+    timings["kiss_matcher"] = time.perf_counter() - t0
+    cpu["kiss_matcher"] = time.process_time() - c0
+    # the library's own split of the estimate (seconds, wall)
+    lib = {
+        "voxelization": matcher.get_processing_time(),
+        "features": matcher.get_extraction_time(),
+        "matching": matcher.get_matching_time(),
+        "rejection": matcher.get_rejection_time(),
+        "solver": matcher.get_solver_time(),
+    }
+    for k, v in lib.items():
+        timings[f"kiss_matcher.{k}"] = float(v)
+    T_coarse = np.eye(4)
+    T_coarse[:3, :3] = np.asarray(sol.rotation, dtype=np.float64).reshape(3, 3)
+    T_coarse[:3, 3] = np.asarray(sol.translation, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(T_coarse)):
+        T_coarse = np.eye(4)
+    corr = None
+    if p["inlier_ratio"]:
+        ks, kt = matcher.get_keypoints_from_initial_matching()
+        corr = (np.asarray(ks, dtype=np.float64).reshape(-1, 3), np.asarray(kt, dtype=np.float64).reshape(-1, 3))
+    extras: dict[str, Any] = {
+        "T_coarse": T_coarse.copy(),
+        "valid": bool(sol.valid),
+        "n_rotation_inliers": int(matcher.get_num_rotation_inliers()),
+        "n_final_inliers": int(matcher.get_num_final_inliers()),
+    }
+
+    t1, c1 = time.perf_counter(), time.process_time()
+    T = T_coarse.copy()
+    if p["icp_distances"]:
+        import small_gicp
+
+        from umereg.geometry import voxel_downsample
+
+        vs = p["icp_voxel"]
+        s = np.ascontiguousarray(voxel_downsample(np.asarray(source, dtype=np.float64)[:, :3], vs)[0], dtype=np.float64)
+        t = np.ascontiguousarray(voxel_downsample(np.asarray(target, dtype=np.float64)[:, :3], vs)[0], dtype=np.float64)
+        for dist in p["icp_distances"]:
+            res = small_gicp.align(t, s, T, registration_type=p["icp_type"], downsampling_resolution=vs,
+                                   max_correspondence_distance=float(dist), max_iterations=p["icp_iterations"],
+                                   num_threads=n_threads)
+            T_new = np.asarray(res.T_target_source, dtype=np.float64)
+            if np.all(np.isfinite(T_new)):
+                T = T_new
+        extras["icp_converged"] = bool(res.converged)
+        extras["icp_iterations"] = int(res.iterations)
+        extras["icp_inliers"] = int(res.num_inliers)
+    timings["icp"] = time.perf_counter() - t1
+    cpu["icp"] = time.process_time() - c1
+    timings["total"] = time.perf_counter() - t0
+    cpu["total"] = time.process_time() - c0
+    extras.update(timings=timings, cpu_times=cpu)
     if corr is not None:
         extras["correspondences"] = corr
     return T, extras
@@ -290,3 +469,5 @@ register_method("identity", _identity, description="the identity transform (test
 register_method("umereg", _umereg, _umereg_resolve, description="UMERegRobust pipeline (umereg.Pipeline)")
 register_method("fpfh-ransac", _fpfh_ransac, _fpfh_resolve,
                 description="FPFH + RANSAC (mutual filter) + ICP via Open3D")
+register_method("kiss-matcher", _kiss, _kiss_resolve,
+                description="KISS-Matcher (Faster-PFH, ROBIN, GNC) + ICP via small_gicp")

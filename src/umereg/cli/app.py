@@ -1,4 +1,10 @@
-"""The typer application object shared by every sub-command module, and ``main``."""
+"""The typer application object shared by every sub-command module, and ``main``.
+
+Start-up cost matters here (``umereg --help`` should answer in well under a second):
+this module and every ``*_cmd.py`` import only the standard library, typer and
+``umereg.errors`` at module level; numpy, rich, pydantic, torch, numba and the pipeline
+are imported inside the command functions that use them.
+"""
 
 from __future__ import annotations
 
@@ -6,10 +12,18 @@ import os
 import sys
 import traceback
 
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
 import typer
-from rich.console import Console
 
 from umereg.errors import UmeregError
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+# the preset names, for help texts (umereg.config.PRESETS pulls in pydantic; a test keeps the two equal)
+PRESET_NAMES: tuple[str, ...] = ("outdoor", "indoor", "object")
 
 app = typer.Typer(
     name="umereg",
@@ -17,14 +31,23 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # plain (click-style) help and usage errors: rendering them with rich costs about as
+    # much CPU as everything else ``umereg --help`` does (docs/timings.md, "Start-up")
+    rich_markup_mode=None,
 )
 
-err_console = Console(stderr=True)
+
+@lru_cache(maxsize=None)
+def err_console() -> "Console":
+    """The stderr rich console, created (and rich imported) on first use."""
+    from rich.console import Console
+
+    return Console(stderr=True)
 
 
 def fail(message: str, code: int = 2) -> "typer.Exit":
     """Print a one-line error to stderr and return the Exit to raise."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console().print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
@@ -33,15 +56,15 @@ def main() -> None:
     try:
         app(standalone_mode=True)
     except UmeregError as exc:  # raised outside a command's own handler
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        err_console().print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
-        err_console.print("[bold red]error:[/] interrupted")
+        err_console().print("[bold red]error:[/] interrupted")
         sys.exit(130)
     except Exception as exc:  # a bug: still one line unless asked for the traceback
         if os.environ.get("UMEREG_DEBUG"):
             traceback.print_exc()
-        err_console.print(
+        err_console().print(
             f"[bold red]error:[/] internal error ({type(exc).__name__}: {exc}); "
             "please report it, with UMEREG_DEBUG=1 for the traceback",
             highlight=False,

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
 
 from umereg.cli.app import app, fail
 from umereg.errors import InputError, UmeregError
@@ -57,6 +56,8 @@ def bench_command(
     quiet: bool = typer.Option(False, help="no progress bar"),
 ) -> None:
     """Run a registration method over a benchmark and report RR, mRRE, mRTE, times (resumable)."""
+    from rich.console import Console
+
     from umereg.benchmarks.runner import open_benchmark, run_benchmark
     from umereg.benchmarks.summary import summary_table
 
@@ -91,6 +92,7 @@ def compare_command(
     as_json: bool = typer.Option(False, "--json", help="print the summaries as one JSON object"),
 ) -> None:
     """Lay several benchmark runs side by side: one table, one CRE CDF plot."""
+    from rich.console import Console
     from umereg.benchmarks.runner import compare_runs
 
     try:
@@ -121,6 +123,8 @@ def make_benchmark_command(
     rebuild: bool = typer.Option(False, help="synthetic: rebuild even when cached"),
 ) -> None:
     """Build KITTI / RotKITTI / LoKITTI-style problem lists (or the fixed synthetic benchmark)."""
+    from rich.console import Console
+
     err = Console(stderr=True)
     try:
         if dataset == "synthetic":

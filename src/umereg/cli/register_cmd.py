@@ -8,17 +8,13 @@ import warnings
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from umereg.cli.app import app, fail, parse_overrides
-from umereg.config import PRESETS
+from umereg.cli.app import PRESET_NAMES, app, fail, parse_overrides
 from umereg.errors import UmeregError
 
 
-def _format_matrix(T: np.ndarray) -> str:
+def _format_matrix(T: "np.ndarray") -> str:
     return "\n".join("  ".join(f"{v: .6f}" for v in row) for row in T)
 
 
@@ -26,7 +22,7 @@ def _format_matrix(T: np.ndarray) -> str:
 def register_command(
     source: Path = typer.Argument(..., help="source cloud (moved into the target frame)"),
     target: Path = typer.Argument(..., help="target cloud"),
-    preset: str = typer.Option("outdoor", help=f"one of: {', '.join(PRESETS)}"),
+    preset: str = typer.Option("outdoor", help=f"one of: {', '.join(PRESET_NAMES)}"),
     weights: Optional[Path] = typer.Option(None, help="learned coloring weights (.pt); default: the packaged ones"),
     coloring: Optional[str] = typer.Option(None, help="auto | learned | geometric"),
     seed: int = typer.Option(0, help="random seed (results are deterministic for a seed)"),
@@ -37,6 +33,9 @@ def register_command(
     set_: Optional[list[str]] = typer.Option(None, "--set", help="override any config field, e.g. --set selection.sigma=1.0"),
 ) -> None:
     """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame)."""
+    from rich.console import Console
+    from rich.table import Table
+
     import umereg
     from umereg.config import preset as make_preset
     from umereg.geometry import transform_points

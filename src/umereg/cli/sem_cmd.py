@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
 from umereg.cli.app import app, fail
@@ -25,6 +24,8 @@ def sem_command(
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ) -> None:
     """Equalize the sampling of one cloud (method.md 1.1) and print what it did."""
+    import numpy as np
+
     from umereg.config import preset as get_preset
     from umereg.io import read_cloud
     from umereg.sem import equalize, resolve_method
@@ -91,6 +92,8 @@ def _with(cfg, overrides: dict):
 
 
 def _write(path: Path, pts) -> None:
+    import numpy as np
+
     from umereg.errors import InputError
 
     suffix = path.suffix.lower()

@@ -485,16 +485,51 @@ def beams_from_elevation(points: np.ndarray, *, min_range: float = 1.0, n_sector
     return BeamInfo(beam, n_b, "elevation", quality, azimuth=az)
 
 
+# clouds above LARGE points (maps, merged scans) get cheap necessary tests before the full
+# recovery, so that rejecting a map costs little: the scan order must show in the first
+# ORDER_PREFIX points, and the elevation beams in a strided sample of ELEVATION_SAMPLE
+# points (a 64-beam KITTI scan keeps its 64 beams at half its points, ~62 k, and 61 of them
+# at a quarter). A shuffled 128-beam scan of more than LARGE points (dual return) could miss
+# its beams there and go to the MLS, which works on any cloud.
+LARGE = 300_000
+ORDER_PREFIX = 20_000
+ELEVATION_SAMPLE = 60_000
+FAR_M = 1000.0  # a sensor-frame scan has its median point within this range
+
+
+def _far_from_origin(points: np.ndarray, n_sample: int = 20_000) -> bool:
+    """True when the cloud lies far from the origin (median range > FAR_M): not a scan in
+    its sensor frame (a map in UTM coordinates, a scan moved into a world frame)."""
+    sub = points[:: max(1, len(points) // n_sample)]
+    return bool(np.median(np.einsum("ij,ij->i", sub[:, :3], sub[:, :3])) > FAR_M**2)
+
+
+def _order_prefix_ok(points: np.ndarray) -> bool:
+    P = np.ascontiguousarray(points[:ORDER_PREFIX, :3], dtype=np.float64)
+    _, _, small, _ = _order_rows(P, np.radians(0.05), np.radians(20.0), np.radians(1.0))
+    return small >= 0.5
+
+
 def recover_beams(points: np.ndarray, ring: np.ndarray | None = None) -> BeamInfo | None:
     """Beam id per point from ``ring``, else the scan order, else elevation clustering.
 
     Returns None when the cloud shows no beam structure (not a spinning-LiDAR scan in its
-    sensor frame).
+    sensor frame). Clouds far from the origin are rejected at once; clouds of more than
+    ``LARGE`` points are tried on a prefix / a sample first (see above), the full recovery
+    runs only when those show beams.
     """
     points = np.asarray(points, dtype=np.float64)
     if ring is not None:
         return beams_from_ring(points, ring)
-    info = beams_from_order(points)
-    if info is not None:
-        return info
+    if len(points) >= 500 and _far_from_origin(points):
+        return None
+    large = len(points) > LARGE
+    if not large or _order_prefix_ok(points):
+        info = beams_from_order(points)
+        if info is not None:
+            return info
+    if large:
+        step = -(-len(points) // ELEVATION_SAMPLE)
+        if beams_from_elevation(points[::step]) is None:
+            return None
     return beams_from_elevation(points)

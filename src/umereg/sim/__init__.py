@@ -18,7 +18,7 @@ See ``docs/simulator.md``.
 
 from umereg.sim._shapes import CLASS_NAMES
 from umereg.sim.lidar import scan
-from umereg.sim.pairs import simulate_pair
+from umereg.sim.pairs import limit_fov, mount_tilt_T, simulate_pair
 from umereg.sim.sensors import SENSORS, SensorSpec, get_sensor
 from umereg.sim.trajectory import generate_trajectory
 from umereg.sim.world import GENERATOR_VERSION, World, generate_world
@@ -39,6 +39,8 @@ __all__ = [
     "generate_trajectory",
     "generate_world",
     "get_sensor",
+    "limit_fov",
+    "mount_tilt_T",
     "read_kitti_calib",
     "read_kitti_poses",
     "scan",

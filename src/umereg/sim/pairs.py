@@ -51,8 +51,34 @@ def _lane_pose(world: World, rng):
     return xy, math.atan2(u[1], u[0])
 
 
+def mount_tilt_T(roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """``T_vehicle_sensor`` (4x4) of a sensor mounted with ``roll`` (about x) then ``pitch``
+    (about y) in degrees, same optical centre: a tilted mount."""
+    r, p = math.radians(float(roll_deg)), math.radians(float(pitch_deg))
+    Rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    Ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    T = np.eye(4)
+    T[:3, :3] = Ry @ Rx
+    return T
+
+
+def limit_fov(points: np.ndarray, fov_deg: float, centre_deg: float = 0.0) -> np.ndarray:
+    """The points of a sensor-frame scan within a horizontal field of view of ``fov_deg``
+    centred on azimuth ``centre_deg`` (0 = forward, +x): a solid-state or forward-facing
+    sensor. ``fov_deg >= 360`` keeps everything."""
+    fov_deg = float(fov_deg)
+    if not (math.isfinite(fov_deg) and fov_deg > 0):
+        raise InputError(f"fov_deg must be a positive number, got {fov_deg}")
+    if fov_deg >= 360.0:
+        return points
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0])) - float(centre_deg)
+    az = (az + 180.0) % 360.0 - 180.0
+    return points[np.abs(az) <= fov_deg / 2.0]
+
+
 def simulate_pair(world_seed: int = 0, sensor: str = "hdl64", distance_m: float = 5.0, yaw_deg: float = 0.0,
-                  seed: int = 0):
+                  seed: int = 0, source_tilt_deg: tuple[float, float] = (0.0, 0.0),
+                  target_tilt_deg: tuple[float, float] = (0.0, 0.0)):
     """A realistic registration pair: two sensor poses on the roads of world ``world_seed``,
     ``distance_m`` apart (horizontally) with a relative heading of about ``yaw_deg`` (within
     a few degrees; 90 deg pairs are found at junctions, 180 deg ones on opposite lanes).
@@ -60,6 +86,10 @@ def simulate_pair(world_seed: int = 0, sensor: str = "hdl64", distance_m: float 
     Returns ``(source, target, T_target_source)``: two float32 ``(N, 4)`` scans
     (x y z intensity, each in its own sensor frame) and the 4 x 4 float64 transform that
     maps source points into the target frame. Deterministic in all arguments.
+
+    ``source_tilt_deg`` / ``target_tilt_deg``: (roll, pitch) of a tilted sensor mount on
+    that car; the sweep is ray-cast from the tilted sensor, so its beams cross the ground
+    obliquely as a real tilted mount's do, and the scan is in the tilted sensor frame.
     """
     spec = get_sensor(sensor)
     try:
@@ -99,8 +129,11 @@ def simulate_pair(world_seed: int = 0, sensor: str = "hdl64", distance_m: float 
         if score[k] < 1.5:  # on the road, heading within 15 deg of the road (or in a junction)
             break
     _, sxy, syaw, txy, tyaw = best
-    T_s = pose_on_ground(world, float(sxy[0]), float(sxy[1]), syaw, spec.mount_height)
-    T_t = pose_on_ground(world, float(txy[0]), float(txy[1]), tyaw, spec.mount_height)
+    for name, tilt in (("source_tilt_deg", source_tilt_deg), ("target_tilt_deg", target_tilt_deg)):
+        if len(tilt) != 2 or not all(math.isfinite(float(v)) and abs(float(v)) <= 45.0 for v in tilt):
+            raise InputError(f"{name} must be (roll, pitch) in [-45, 45] degrees, got {tilt!r}")
+    T_s = pose_on_ground(world, float(sxy[0]), float(sxy[1]), syaw, spec.mount_height) @ mount_tilt_T(*source_tilt_deg)
+    T_t = pose_on_ground(world, float(txy[0]), float(txy[1]), tyaw, spec.mount_height) @ mount_tilt_T(*target_tilt_deg)
     source = scan(world, T_s, spec, np.random.default_rng([int(seed), int(world_seed), 1]))
     target = scan(world, T_t, spec, np.random.default_rng([int(seed), int(world_seed), 2]))
     T_ts = np.linalg.inv(T_t) @ T_s

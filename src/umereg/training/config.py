@@ -39,6 +39,10 @@ class DataConfig(_Section):
     heading_deg: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0, 90.0, 180.0],
                                      description="relative sensor headings asked from the simulator (drawn uniformly)")
     yaw_deg: float = Field(180.0, ge=0, le=180, description="independent random yaw in [-yaw, yaw] on each cloud")
+    tilt_share: float = Field(0.0, ge=0, le=1, description="share of clouds scanned from a tilted mount")
+    tilt_max_deg: float = Field(20.0, ge=0, le=45, description="a tilted mount's roll and pitch, each uniform in [-max, max]")
+    fov_share: float = Field(0.0, ge=0, le=1, description="share of clouds cut to a limited horizontal field of view")
+    fov_deg: tuple[float, float] = Field((90.0, 360.0), description="range of that field of view (deg), centre at random")
     sem_method: Literal["range_image", "voxel", "auto", "mls"] = Field(
         "range_image", description="SEM as at inference (range_image on sensor-frame LiDAR scans)")
     voxel_size: float = Field(0.3, gt=0)
@@ -63,6 +67,8 @@ class DataConfig(_Section):
         lo, hi = self.distance_m
         if not (0 <= lo <= hi <= self.max_distance_m):
             raise ValueError(f"distance_m must satisfy 0 <= lo <= hi <= max_distance_m, got {self.distance_m}")
+        if not (0 < self.fov_deg[0] <= self.fov_deg[1] <= 360):
+            raise ValueError(f"fov_deg must satisfy 0 < lo <= hi <= 360, got {self.fov_deg}")
         if not self.sensors:
             raise ValueError("sensors must not be empty")
         if self.kitti_share > 0 and not self.kitti_root:
@@ -108,7 +114,14 @@ class TrainConfig(_Section):
     out_dim: int = Field(32, ge=1)
     seed: int = Field(0, ge=0)
     steps: int = Field(1000, ge=1)
-    lr: float = Field(1e-4, gt=0)
+    lr: float = Field(1e-4, gt=0, description="peak learning rate (Adam)")
+    lr_schedule: Literal["constant", "cosine"] = Field(
+        "constant", description="'cosine': linear warm-up, then cosine decay from lr to lr_min at `steps`")
+    warmup_steps: int = Field(0, ge=0, description="linear warm-up steps of the cosine schedule")
+    lr_min: float = Field(0.0, ge=0, description="learning rate at the end of the cosine schedule")
+    state_dir: str | None = Field(
+        None, description="folder kept in the repository: compact resume state (state.pt, <= 15 MB, overwritten), "
+                          "fp16 weights, thinned log and curves, written at every checkpoint")
     grad_accum: int = Field(1, ge=1, description="pairs per optimiser step")
     grad_clip: float = Field(10.0, ge=0, description="max gradient norm (0: off)")
     max_wall_s: float = Field(0.0, ge=0, description="stop (with a checkpoint) after this wall time (0: no limit)")

@@ -28,7 +28,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,23 @@ class PairSpec:
     sim_seed: int
     yaw_src: float
     yaw_tgt: float
+    # (roll, pitch) of a tilted mount and the horizontal field of view (deg) of each cloud
+    tilt_src: tuple[float, float] = (0.0, 0.0)
+    tilt_tgt: tuple[float, float] = (0.0, 0.0)
+    fov_src: tuple[float, float] = (360.0, 0.0)  # (width, centre azimuth)
+    fov_tgt: tuple[float, float] = (360.0, 0.0)
+
+    def key_dict(self) -> dict:
+        """The fields that determine the pair; defaults of the later fields are left out so
+        caches of specs made before them keep their keys."""
+        d = asdict(self)
+        for name in ("tilt_src", "tilt_tgt"):
+            if tuple(d[name]) == (0.0, 0.0):
+                d.pop(name)
+        for name in ("fov_src", "fov_tgt"):
+            if d[name][0] >= 360.0:
+                d.pop(name)
+        return d
 
 
 @dataclass
@@ -79,6 +96,7 @@ def pair_specs(cfg: DataConfig, split: str, n: int, seed: int) -> list[PairSpec]
     if n > 0 and not worlds:
         raise InputError(f"no world seeds for split {split!r}")
     rng = np.random.default_rng([int(seed), 0 if split == "train" else 1, 0x7A11])
+    extra = np.random.default_rng([int(seed), 0 if split == "train" else 1, 0x7117])
     lo, hi = cfg.distance_m
     out = []
     for i in range(n):
@@ -90,8 +108,25 @@ def pair_specs(cfg: DataConfig, split: str, n: int, seed: int) -> list[PairSpec]
             d = float(rng.uniform(lo, hi))
         heading = float(cfg.heading_deg[int(rng.integers(len(cfg.heading_deg)))]) if cfg.heading_deg else 0.0
         yaw_s, yaw_t = (float(v) for v in rng.uniform(-cfg.yaw_deg, cfg.yaw_deg, 2))
-        out.append(PairSpec(w, sensor, round(d, 3), heading, int(rng.integers(1 << 30)), round(yaw_s, 4), round(yaw_t, 4)))
+        spec = PairSpec(w, sensor, round(d, 3), heading, int(rng.integers(1 << 30)), round(yaw_s, 4), round(yaw_t, 4))
+        out.append(_with_mount_and_fov(spec, cfg, extra))
     return out
+
+
+def _with_mount_and_fov(spec: PairSpec, cfg: DataConfig, rng: np.random.Generator) -> PairSpec:
+    """Draw tilt and field of view per cloud from their own stream (so the base draws,
+    and the pairs of configs without them, stay as they were)."""
+    u = rng.random(4)
+    tilt = rng.uniform(-cfg.tilt_max_deg, cfg.tilt_max_deg, (2, 2))
+    fov = rng.uniform(cfg.fov_deg[0], cfg.fov_deg[1], 2)
+    centre = rng.uniform(-180.0, 180.0, 2)
+    kw = {}
+    for c, name in enumerate(("src", "tgt")):
+        if u[c] < cfg.tilt_share:
+            kw[f"tilt_{name}"] = (round(float(tilt[c, 0]), 3), round(float(tilt[c, 1]), 3))
+        if u[2 + c] < cfg.fov_share and fov[c] < 360.0:
+            kw[f"fov_{name}"] = (round(float(fov[c]), 2), round(float(centre[c]), 2))
+    return replace(spec, **kw) if kw else spec
 
 
 def _sem(points: np.ndarray, cfg: DataConfig) -> np.ndarray:
@@ -120,8 +155,14 @@ def generate_pair(spec: PairSpec, cfg: DataConfig) -> TrainPair:
     """Simulate, yaw, SEM and crop one pair (deterministic in ``spec`` and ``cfg``)."""
     from umereg.sim import simulate_pair
 
+    from umereg.sim import limit_fov
+
     s, t, T = simulate_pair(world_seed=spec.world_seed, sensor=spec.sensor, distance_m=spec.distance_m,
-                            yaw_deg=spec.heading_deg, seed=spec.sim_seed)
+                            yaw_deg=spec.heading_deg, seed=spec.sim_seed,
+                            source_tilt_deg=tuple(spec.tilt_src), target_tilt_deg=tuple(spec.tilt_tgt))
+    # the field of view is cut in the sensor frame, before the training yaw
+    s = limit_fov(s, *spec.fov_src)
+    t = limit_fov(t, *spec.fov_tgt)
     s3, t3, T = yaw_pair(s[:, :3].astype(np.float64), t[:, :3].astype(np.float64), T, spec.yaw_src, spec.yaw_tgt)
     src = _crop(_sem(s3, cfg), cfg.crop_radius)
     tgt = _crop(_sem(t3, cfg), cfg.crop_radius)
@@ -133,7 +174,7 @@ def _cfg_fingerprint(cfg: DataConfig) -> dict:
 
 
 def spec_key(spec: PairSpec, cfg: DataConfig) -> str:
-    blob = json.dumps({"spec": asdict(spec), **_cfg_fingerprint(cfg)}, sort_keys=True)
+    blob = json.dumps({"spec": spec.key_dict(), **_cfg_fingerprint(cfg)}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -320,16 +361,20 @@ class PairSource:
 
 
 def generate_cli(argv: list[str] | None = None) -> None:  # pragma: no cover - helper entry point
-    """``python -m umereg.training.data CONFIG``: fill the cache (train + val) in this process."""
+    """``python -m umereg.training.data CONFIG [K/N]``: fill the cache (val, then train) in
+    this process; with ``K/N`` only the pairs i with i % N == K (run N of these at once)."""
     import sys
 
     from umereg.training.config import load_train_config
 
     args = sys.argv[1:] if argv is None else argv
+    if not args:
+        raise SystemExit("usage: python -m umereg.training.data CONFIG [K/N]")
     cfg = load_train_config(args[0])
+    k, n_shards = (int(v) for v in args[1].split("/")) if len(args) > 1 else (0, 1)
     for split, n in (("val", cfg.data.n_val_pairs), ("train", cfg.data.n_pairs)):
         src = PairSource(cfg.data, cfg.seed, split, n, background=False, log=print)
-        for i in range(len(src)):
+        for i in range(k, len(src), n_shards):
             t0 = time.time()
             p = src.pair(i)
             if p is not None:

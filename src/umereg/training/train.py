@@ -44,6 +44,36 @@ TRAIN_LOG_KEYS = ("kind", "step", "total", "pw", "ume", "reg", "n_keypoints", "n
 VAL_LOG_KEYS = ("kind", "step", "inlier_ratio", "hyp_share", "rr", "rr_pairs", "val_total", "val_pw", "val_ume",
                 "val_reg", "val_s", "wall_s")
 CKPT_FORMAT = "umereg-train-checkpoint"
+STATE_FORMAT = "umereg-train-state"  # the compact, committed resume state
+STATE_LOG_EVERY = 10  # the committed log keeps every validation and every 10th train record
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    x = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * x))
+
+
+def compact_state(model: torch.nn.Module, opt: torch.optim.Optimizer) -> dict[str, Any]:
+    """Model (fp32, incl. BatchNorm statistics) and Adam state with its moments in bf16:
+    about 4 + 2 + 2 bytes per weight (14.4 MB for the 1.8 M-weight half network)."""
+    osd = opt.state_dict()
+    state = {}
+    for k, v in osd["state"].items():
+        state[k] = {name: (t.to(torch.bfloat16) if torch.is_tensor(t) and t.dim() > 0 else t) for name, t in v.items()}
+    return {"model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "optimizer": {"state": state, "param_groups": osd["param_groups"]}}
+
+
+def expand_optimizer_state(osd: dict[str, Any]) -> dict[str, Any]:
+    state = {k: {name: (t.float() if torch.is_tensor(t) and t.dtype == torch.bfloat16 else t) for name, t in v.items()}
+             for k, v in osd["state"].items()}
+    return {"state": state, "param_groups": osd["param_groups"]}
 
 
 def resolve_device(name: str) -> torch.device:
@@ -140,6 +170,7 @@ class Trainer:
         self.log = _Log(self.out / "log.jsonl")
         self.loss_cfg = cfg.loss_config()
         self.ckpt_path = self.out / "last.pt"
+        self.state_dir = Path(cfg.state_dir) if cfg.state_dir else None
 
         torch.manual_seed(cfg.seed)
         self.model = build_network(cfg.network, out_dim=cfg.out_dim).to(self.device)
@@ -152,13 +183,13 @@ class Trainer:
         self.wall_before = 0.0  # wall time of earlier sessions (resume)
         self.best = None
         if resume:
-            if not self.ckpt_path.is_file():
-                raise InputError(f"--resume: no checkpoint {self.ckpt_path}")
             self._load_checkpoint()
             self.log.truncate_after(self.step)
         else:
             if self.ckpt_path.is_file():
                 raise InputError(f"{self.out} already holds a run (last.pt): pass --resume or choose another --out")
+            if self.state_dir is not None and (self.state_dir / "state.pt").is_file():
+                raise InputError(f"{self.state_dir} already holds a run's state (state.pt): pass --resume to continue it")
             if self.log.path.is_file():
                 self.log.path.unlink()
         cfg.save(self.out / "config.json")
@@ -188,21 +219,71 @@ class Trainer:
         torch.save(payload, tmp)
         os.replace(tmp, self.ckpt_path)
         save_weights(self.model, self.out / "weights_last.pt", fp16=True, meta=self._weights_meta())
+        if self.state_dir is not None:
+            self._write_state(payload)
+
+    def _write_state(self, payload: dict[str, Any]) -> None:
+        """The committed copy of the run: state.pt (compact, overwritten in place), fp16
+        weights, the thinned log and the curves."""
+        import shutil
+
+        from umereg.nn import save_weights
+
+        d = self.state_dir
+        d.mkdir(parents=True, exist_ok=True)
+        small = {k: v for k, v in payload.items() if k not in ("model", "optimizer")}
+        small.update(compact_state(self.model, self.opt), format=STATE_FORMAT)
+        tmp = d / "state.pt.tmp"
+        torch.save(small, tmp)
+        os.replace(tmp, d / "state.pt")
+        save_weights(self.model, d / "weights_last.pt", fp16=True, meta=self._weights_meta())
+        if (self.out / "weights_best.pt").is_file():
+            shutil.copyfile(self.out / "weights_best.pt", d / "weights_best.pt")
+        recs = [r for r in self.log.read()
+                if r.get("kind") != "train" or int(r.get("step", 0)) % STATE_LOG_EVERY == 0]
+        tmp = d / "log.jsonl.tmp"
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in recs))
+        os.replace(tmp, d / "log.jsonl")
+        self.cfg.save(d / "config.json")
+
+    def _resume_source(self) -> Path:
+        """last.pt, or the committed compact state when it is newer or last.pt is absent
+        (a fresh machine: the run continues from what the repository holds)."""
+        state = self.state_dir / "state.pt" if self.state_dir is not None else None
+        if not self.ckpt_path.is_file():
+            if state is not None and state.is_file():
+                return state
+            where = f" or {state}" if state is not None else ""
+            raise InputError(f"--resume: no checkpoint {self.ckpt_path}{where}")
+        if state is not None and state.is_file():
+            with contextlib.suppress(Exception):
+                s_step = int(torch.load(state, map_location="cpu", weights_only=False)["step"])
+                c_step = int(torch.load(self.ckpt_path, map_location="cpu", weights_only=False)["step"])
+                if s_step > c_step:
+                    return state
+        return self.ckpt_path
 
     def _load_checkpoint(self) -> None:
+        path = self._resume_source()
         try:
-            ck = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            ck = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as exc:  # noqa: BLE001
-            raise InputError(f"cannot read checkpoint {self.ckpt_path}: {exc}") from None
-        if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
-            raise InputError(f"{self.ckpt_path} is not a umereg training checkpoint")
+            raise InputError(f"cannot read checkpoint {path}: {exc}") from None
+        if not isinstance(ck, dict) or ck.get("format") not in (CKPT_FORMAT, STATE_FORMAT):
+            raise InputError(f"{path} is not a umereg training checkpoint")
+        if ck["format"] == STATE_FORMAT:
+            ck["optimizer"] = expand_optimizer_state(ck["optimizer"])
+            log = self.state_dir / "log.jsonl"
+            if log.is_file() and (not self.log.path.is_file() or path != self.ckpt_path):
+                self.log.path.write_text(log.read_text())
+            self._print(f"resuming from the compact state {path} (step {ck['step']})")
         if ck["config"].get("network") != self.cfg.network:
             raise InputError(f"checkpoint network {ck['config'].get('network')!r} differs from the config's "
                              f"{self.cfg.network!r}")
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         for g in self.opt.param_groups:  # the config may change the learning rate on resume
-            g["lr"] = self.cfg.lr
+            g["lr"] = learning_rate(self.cfg, int(ck["step"]))
         torch.set_rng_state(ck["torch_rng"])
         if ck.get("cuda_rng") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(ck["cuda_rng"])
@@ -269,6 +350,8 @@ class Trainer:
             return None
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        for g in self.opt.param_groups:
+            g["lr"] = learning_rate(cfg, self.step)
         self.opt.step()
         self.step += 1
         rec = {"kind": "train", "step": self.step}

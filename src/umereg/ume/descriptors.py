@@ -84,15 +84,18 @@ def local_ume(
     min_nn: int = 30,
     rank_tol: float = 1e-6,
     seed: int = 0,
+    index_offset: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Local UME descriptors of ``keypoints`` over ``points`` coloured by ``features``.
 
     Returns ``(H (K, M, 4) float64, valid (K,) bool)``; invalid keypoints have fewer than
     ``min_nn`` neighbours or a rank-deficient H and must not be matched.
+    ``index_offset``: the keypoints continue a list already described from that index
+    (the neighbour subsets are drawn as one call over the whole list would draw them).
     """
     if len(points) != len(features):
         raise ValueError(f"points ({len(points)}) and features ({len(features)}) differ in length")
-    idx, cnt = radius_neighbours(points, keypoints, radius, max_nn, seed)
+    idx, cnt = radius_neighbours(points, keypoints, radius, max_nn, seed, index_offset)
     H = ume_from_neighbourhoods(points, features, keypoints, idx, cnt)
     valid = (cnt >= min_nn) & full_rank_mask(H, rank_tol)
     return H, valid

@@ -1,0 +1,194 @@
+"""Failure anatomy: why a pair fails, stage by stage (issue: hard pairs).
+
+    python -m umereg.benchmarks.anatomy --lists kitti rotkitti lokitti --out runs/anatomy [--every 1]
+
+For every pair of the synthetic lists (held-out worlds) it registers with diagnostics and
+records, against the ground truth:
+
+* ``n_correct``: hypotheses within (5 deg, 2 m) of the truth, and the best hypothesis' errors;
+* ``coarse_rank``: the PC-FCHT coarse-score rank of the best-ranked correct hypothesis
+  (0 = it won), and whether it reached the exact re-scoring (``refine_top``);
+* coarse right (5 deg, 2 m) but refined wrong (outside normal precision);
+* the overlap (share of source SEM points with a target SEM point within 0.6 m under GT)
+  and how many source keypoints fall in it;
+* the oracle: source keypoints in the overlap paired with target descriptors taken at the
+  GT-transformed keypoints - the share of their RTUME hypotheses within (5 deg, 2 m), i.e.
+  the coloring's quality without matching; and the share of the actual matches whose
+  target keypoint lies within 2 m of the GT position (matching precision).
+
+Each failing pair (not within normal precision) gets one class, first that applies:
+``refinement`` (coarse right, refined wrong), ``selection`` (a correct hypothesis
+existed), ``overlap`` (< 30 source keypoints in the overlap), ``coloring`` (oracle share
+< 2 %: the features cannot tell the places apart even at the right keypoints),
+``matching`` (the oracle works but the d_pF matches do not find it).
+Writes ``rows.jsonl`` and ``summary.json`` (failure class x count per list).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+CORRECT = (5.0, 2.0)
+OVERLAP_RADIUS = 0.6
+CLASSES = ("refinement", "selection", "overlap", "coloring", "matching")
+
+
+def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed: int = 0) -> dict:
+    """Register one pair with diagnostics and take it apart (see the module docstring)."""
+    from umereg.estimation import rtume
+    from umereg.geometry import KDTree, transform_points, translation_T
+    from umereg.metrics import NORMAL_PRECISION, registration_errors, rre_deg, rte
+    from umereg.ume.descriptors import local_ume
+
+    res = reg.register(source, target, diagnostics=True)
+    d = res.diagnostics
+    src, tgt = d["source"], d["target"]
+    T_loc = translation_T(-tgt.origin) @ T_gt @ translation_T(src.origin)  # GT between the local frames
+    R_gt, t_gt = T_loc[:3, :3], T_loc[:3, 3]
+    e_r = rre_deg(d["R"], R_gt[None])
+    e_t = rte(d["t"], t_gt[None])
+    correct = (e_r <= CORRECT[0]) & (e_t <= CORRECT[1])
+    order = np.argsort(-d["scores"], kind="stable")  # the coarse ranking (fine scores on the refined)
+    rank_of = np.empty(len(order), np.int64)
+    rank_of[order] = np.arange(len(order))
+    best_correct_rank = int(rank_of[correct].min()) if correct.any() else None
+    rre_f, rte_f = registration_errors(res.T_target_source, T_gt)
+    rre_c, rte_c = registration_errors(res.T_target_source_coarse, T_gt)
+    ok = bool(rre_f <= NORMAL_PRECISION[0] and rte_f <= NORMAL_PRECISION[1])
+    coarse_ok = bool(rre_c <= CORRECT[0] and rte_c <= CORRECT[1])
+
+    # overlap and keypoints in it
+    moved = transform_points(T_loc, src.points)
+    dist, _ = KDTree(tgt.points).nearest(moved)
+    overlap = float(np.mean(dist <= OVERLAP_RADIUS))
+    kp_moved = transform_points(T_loc, src.keypoints)
+    kd, _ = KDTree(tgt.points).nearest(kp_moved)
+    in_overlap = kd <= OVERLAP_RADIUS
+    # oracle: target descriptors at the GT positions of the overlap keypoints
+    cfg = reg.config.descriptor
+    oracle_share = None
+    n_oracle = 0
+    if in_overlap.any():
+        H_t, ok_t = local_ume(tgt.points, tgt.features, kp_moved[in_overlap], radius=cfg.radius, max_nn=cfg.max_nn,
+                              min_nn=cfg.min_nn, rank_tol=cfg.rank_tol, seed=seed)
+        H_s = src.descriptors[in_overlap]
+        sel = ok_t
+        n_oracle = int(sel.sum())
+        if n_oracle:
+            R_o, t_o = rtume(H_s[sel], H_t[sel], src.keypoints[in_overlap][sel], kp_moved[in_overlap][sel])
+            oracle_share = float(np.mean((rre_deg(R_o, R_gt[None]) <= CORRECT[0]) & (rte(t_o, t_gt[None]) <= CORRECT[1])))
+    # matching precision: target keypoint of the match near the GT position of the source keypoint
+    gt_pos = kp_moved[d["match_source"]]
+    match_prec = float(np.mean(np.linalg.norm(tgt.keypoints[d["match_target"]] - gt_pos, axis=1) <= CORRECT[1]))
+
+    cls = None
+    if not ok:
+        if coarse_ok:
+            cls = "refinement"
+        elif correct.any():
+            cls = "selection"
+        elif int(in_overlap.sum()) < 30:
+            cls = "overlap"
+        elif oracle_share is None or oracle_share < 0.02:
+            cls = "coloring"
+        else:
+            cls = "matching"
+    return {
+        "ok": ok, "class": cls, "rre": float(rre_f), "rte": float(rte_f), "rre_coarse": float(rre_c),
+        "rte_coarse": float(rte_c), "coarse_ok": coarse_ok,
+        "n_hypotheses": int(len(correct)), "n_correct": int(correct.sum()),
+        "best_hyp_rre": float(e_r[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),
+        "best_hyp_rte": float(e_t[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),
+        "best_correct_rank": best_correct_rank,
+        "best_correct_refined": bool(correct[d["refined"]].any()),
+        "overlap": overlap, "n_keypoints": int(len(src.keypoints)), "keypoints_in_overlap": int(in_overlap.sum()),
+        "oracle_share": oracle_share, "n_oracle": n_oracle, "match_precision": match_prec,
+        "confidence": float(res.confidence), "score": float(res.score), "fitness": float(res.fitness),
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    out = {}
+    for name in sorted({r["list"] for r in rows}):
+        sel = [r for r in rows if r["list"] == name]
+        fails = [r for r in sel if not r["ok"]]
+        out[name] = {
+            "n_pairs": len(sel), "n_ok": len(sel) - len(fails),
+            "rr_normal": (len(sel) - len(fails)) / max(1, len(sel)),
+            "classes": {c: sum(r["class"] == c for r in fails) for c in CLASSES},
+            "median_oracle_share": float(np.median([r["oracle_share"] or 0.0 for r in sel])),
+            "median_oracle_share_failures": float(np.median([r["oracle_share"] or 0.0 for r in fails])) if fails else None,
+            "median_match_precision": float(np.median([r["match_precision"] for r in sel])),
+            "median_overlap_failures": float(np.median([r["overlap"] for r in fails])) if fails else None,
+            "median_overlap_ok": float(np.median([r["overlap"] for r in sel if r["ok"]])) if len(fails) < len(sel) else None,
+        }
+    return out
+
+
+def markdown(summary: dict) -> str:
+    lines = ["| list | pairs | RR normal | " + " | ".join(CLASSES) + " | oracle share (median, all / failed) | match precision |",
+             "|---|---|---|" + "---|" * len(CLASSES) + "---|---|"]
+    for name, s in summary.items():
+        fo = s["median_oracle_share_failures"]
+        lines.append(f"| {name} | {s['n_pairs']} | {100 * s['rr_normal']:.1f} % | "
+                     + " | ".join(str(s["classes"][c]) for c in CLASSES)
+                     + f" | {100 * s['median_oracle_share']:.1f} % / {'-' if fo is None else f'{100 * fo:.1f} %'}"
+                     + f" | {100 * s['median_match_precision']:.1f} % |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from umereg.benchmarks.synthetic import open_synthetic
+    from umereg.cli.app import parse_overrides
+    from umereg.config import preset
+    from umereg.pipeline import Registrar
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--lists", nargs="+", default=["kitti", "rotkitti", "lokitti"])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--every", type=int, default=1, help="every k-th pair of each list")
+    ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
+    a = ap.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    cfg = preset("outdoor").with_overrides(**parse_overrides(a.set))
+    cfg.save(a.out / "config.json")
+    reg = Registrar(cfg)
+    rows_path = a.out / "rows.jsonl"
+    done = set()
+    rows = []
+    if rows_path.is_file():  # resume
+        for line in rows_path.read_text().splitlines():
+            r = json.loads(line)
+            rows.append(r)
+            done.add((r["list"], r["id"]))
+    t0 = time.time()
+    with open(rows_path, "a") as fh, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in a.lists:
+            pl = open_synthetic(name)
+            for i, pair in enumerate(pl):
+                if i % a.every or (name, pair.id) in done:
+                    continue
+                s, t = pair.load()
+                row = {"list": name, "id": pair.id, "distance_m": pair.metadata.get("distance_m"),
+                       "rotation_deg": pair.metadata.get("rotation_deg"), **analyse(reg, s, t, pair.T_target_source)}
+                rows.append(row)
+                fh.write(json.dumps(row) + "\n")
+                fh.flush()
+                print(f"{name} {pair.id}: {'ok' if row['ok'] else row['class']}, correct hyps {row['n_correct']}, "
+                      f"oracle {row['oracle_share']}, overlap {row['overlap']:.2f} ({time.time() - t0:.0f} s)", flush=True)
+    summary = summarise(rows)
+    (a.out / "summary.json").write_text(json.dumps({"command": " ".join(sys.argv), "lists": summary}, indent=2))
+    print(markdown(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

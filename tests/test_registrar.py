@@ -1,0 +1,112 @@
+"""The Registrar: clouds prepared once and reused give exactly the one-call results."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import umereg
+from umereg.config import preset
+from umereg.errors import InputError
+from umereg.metrics import registration_errors
+from umereg.pipeline import PreparedCloud, Registrar
+from test_pipeline import FAST, _scan_pair
+
+
+@pytest.fixture(scope="module")
+def scene():
+    src, tgt, T_gt, coloring = _scan_pair(150.0, seed=7)
+    cfg = preset("outdoor").with_overrides(**FAST)
+    return src, tgt, T_gt, Registrar(cfg, coloring=coloring)
+
+
+def test_prepared_clouds_give_the_one_call_result(scene):
+    src, tgt, T_gt, reg = scene
+    direct = reg.register(src, tgt)
+    a = reg.prepare(src, "source", role="source")
+    b = reg.prepare(tgt, "target", role="target")
+    assert isinstance(a, PreparedCloud) and "keypoints" in repr(a)
+    first = reg.register(a, b)
+    again = reg.register(a, b)  # lazily built selection sides are reused
+    for r in (first, again):
+        # the same hypothesis is chosen; ICP's threaded sums may differ in the last bit
+        np.testing.assert_array_equal(r.T_target_source_coarse, direct.T_target_source_coarse)
+        np.testing.assert_allclose(r.T_target_source, direct.T_target_source, rtol=0, atol=1e-9)
+        assert r.score == direct.score and r.confidence == direct.confidence
+    rre, rte = registration_errors(first.T_target_source, T_gt)
+    assert rre <= 1.5 and rte <= 0.6
+    # a pair of prepared clouds does no per-cloud work
+    assert "sem" not in first.timings and "coloring" not in first.timings
+    assert first.info["prepare_timings"][0]["sem"] > 0
+
+
+def test_with_keypoints_is_exactly_a_smaller_preparation(scene):
+    src, tgt, _, reg = scene
+    a = reg.prepare(src, role="source")
+    small_reg = Registrar(reg.config.with_overrides(n_keypoints=1000), coloring=reg.colorings)
+    a_small = small_reg.prepare(src, role="source")
+    view = a.with_keypoints(1000)
+    np.testing.assert_array_equal(view.keypoints, a_small.keypoints)
+    np.testing.assert_array_equal(view.descriptors, a_small.descriptors)
+    with pytest.raises(InputError, match="only"):
+        a.with_keypoints(10**6)
+
+
+def test_a_cloud_prepared_with_other_settings_is_refused(scene):
+    src, tgt, _, reg = scene
+    other = Registrar(reg.config.with_overrides(**{"descriptor.radius": 3.0}), coloring=reg.colorings)
+    a = other.prepare(src)
+    with pytest.raises(InputError, match="descriptor"):
+        reg.register(a, tgt)
+    # per-pair settings may differ
+    per_pair = Registrar(reg.config.with_overrides(n_hypotheses=500), coloring=reg.colorings)
+    assert per_pair.register(reg.prepare(src, role="source"), tgt).n_hypotheses == 500
+
+
+def test_threads_share_prepared_clouds_and_agree(scene):
+    src, tgt, _, reg = scene
+    a = reg.prepare(src, role="source")
+    b = reg.prepare(tgt, role="target")
+    results = [None] * 3
+
+    def work(i):
+        results[i] = reg.register(a, b).T_target_source
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for r in results[1:]:
+        np.testing.assert_allclose(r, results[0], rtol=0, atol=1e-9)
+
+
+def test_pipeline_name_is_kept():
+    assert umereg.Pipeline is Registrar
+
+
+def test_descriptors_made_on_demand_equal_the_one_shot_ones(scene):
+    src, tgt, _, reg = scene
+    lazy = Registrar(reg.config.with_overrides(**{"keypoints.first_pass": 600}), coloring=reg.colorings)
+    a_lazy = lazy.prepare(src, role="source")
+    assert a_lazy.n_described == 600
+    a_lazy.ensure_keypoints(reg.config.keypoints.n_keypoints)
+    a = reg.prepare(src, role="source")
+    np.testing.assert_array_equal(a_lazy.keypoints, a.keypoints)
+    np.testing.assert_array_equal(a_lazy.descriptors, a.descriptors)
+
+
+def test_two_passes_accept_an_agreed_first_answer_or_go_on(scene):
+    src, tgt, T_gt, reg = scene
+    over = {"keypoints.first_pass": 800, "matching.first_pass_hypotheses": 400}
+    always = Registrar(reg.config.with_overrides(**over, **{"selection.accept_confidence": 0.0}), coloring=reg.colorings)
+    never = Registrar(reg.config.with_overrides(**over, **{"selection.accept_confidence": 1.0}), coloring=reg.colorings)
+    one = always.register(src, tgt)
+    assert one.info["passes"] == 1 and one.n_hypotheses == 400
+    assert one.info["n_keypoints"][0] <= 800
+    two = never.register(src, tgt)
+    if two.confidence < 1.0:  # a perfect first pass is accepted even at 1.0
+        assert two.info["passes"] == 2 and two.n_hypotheses == 400 + reg.config.matching.n_hypotheses
+    for r in (one, two):
+        rre, rte = registration_errors(r.T_target_source, T_gt)
+        assert rre <= 1.5 and rte <= 0.6
