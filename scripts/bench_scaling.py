@@ -3,6 +3,7 @@
 
     .venv/bin/python scripts/bench_scaling.py [--sizes 30000 100000 ...] [--repeat 3]
         [--json runs/scaling.json] [--png docs/img/timings_vs_points.png] [--plot-only]
+        [--omp-wait-policy passive]
 
 Maps are simulated HDL-64 sweeps merged along a trajectory (plus the real six-scan KITTI
 map when ../shared/data/kitti is there), shuffled, at UTM offsets; each size runs in a
@@ -26,13 +27,15 @@ def main():
     ap.add_argument("--work", type=Path, default=ROOT / ".cache/scaling", help="map files (.npy) and the sweep cache")
     ap.add_argument("--json", type=Path, default=ROOT / "runs/scaling.json")
     ap.add_argument("--png", type=Path, default=ROOT / "docs/img/timings_vs_points.png")
+    ap.add_argument("--omp-wait-policy", default=None, help="OMP_WAIT_POLICY for the measured processes (e.g. passive)")
     ap.add_argument("--plot-only", action="store_true", help="redraw the plot from --json")
     args = ap.parse_args()
     if args.plot_only:
         result = json.loads(args.json.read_text())
     else:
         result = run_scaling(args.sizes, out_json=args.json, work_dir=args.work,
-                             kitti_root=args.kitti if args.kitti.is_dir() else None, repeat=args.repeat)
+                             kitti_root=args.kitti if args.kitti.is_dir() else None, repeat=args.repeat,
+                             omp_wait_policy=args.omp_wait_policy)
     print(f"{'map':8s} {'points':>10s} {'SEM pts':>8s} {'io s':>6s} {'SEM wall':>8s} {'SEM cpu':>8s} "
           f"{'prep wall':>9s} {'prep cpu':>8s} {'peak MB':>8s} {'load':>5s}")
     for r in result["records"]:

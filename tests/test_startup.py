@@ -72,17 +72,19 @@ def test_preset_names_in_help_match_config():
 
 
 def test_warmup_finds_every_kernel_module():
-    """Every module with an ``@nb.njit`` is found by the warm-up's kernel scan."""
+    """Every module with an ``@nb.njit`` / ``@numba.jit`` line is found by the warm-up's scan."""
+    import re
     from pathlib import Path
 
     import umereg
     from umereg.warmup import kernel_modules
 
+    decorator = re.compile(r"^\s*@(nb|numba)\.n?jit", re.MULTILINE)
     root = Path(umereg.__file__).parent
     expected = set()
     for path in root.rglob("*.py"):
-        if "@nb.njit" in path.read_text(encoding="utf-8") or "@numba.njit" in path.read_text(encoding="utf-8"):
-            rel = path.relative_to(root.parent).with_suffix("")
-            parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
-            expected.add(".".join(parts))
-    assert expected and expected <= set(kernel_modules())
+        if decorator.search(path.read_text(encoding="utf-8")):
+            parts = path.relative_to(root.parent).with_suffix("").parts
+            expected.add(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    assert {"umereg.geometry", "umereg.selection", "umereg.ume.descriptors"} <= expected
+    assert expected == set(kernel_modules())

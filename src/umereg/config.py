@@ -75,6 +75,10 @@ class ColoringConfig(_Section):
     kind: Literal["auto", "learned", "geometric"] = "auto"
     weights: str | None = Field(None, description="path of learned weights; None = the packaged ones")
     device: str = Field("cpu", description="torch device for the learned coloring")
+    threads: int = Field(
+        1, ge=0, description="torch threads of the learned coloring's network (0: the registration's). One is as "
+                             "fast as two on 2 cores (its sparse convolutions are many small ops) and, unlike two, "
+                             "does not slow down 10-30x when other processes load the cores")
     geometric_scales: tuple[float, ...] = Field(
         (0.9, 1.5, 2.4, 3.6), description="neighbourhood radii (m) of the geometric coloring"
     )
@@ -82,7 +86,8 @@ class ColoringConfig(_Section):
 
 class KeypointConfig(_Section):
     n_keypoints: int = Field(10_000, gt=0, description="random SEM points per cloud (same count both sides)")
-    first_pass: int = Field(0, ge=0, description="keypoints of a cheaper first pass (0: one pass); see Registrar")
+    first_pass: int = Field(
+        3000, ge=0, description="keypoints of the first pass (0: one pass with n_keypoints); see umereg.pipeline.Registrar")
 
 
 class DescriptorConfig(_Section):
@@ -96,11 +101,12 @@ class DescriptorConfig(_Section):
 
 class MatchingConfig(_Section):
     method: Literal["nn_softmax", "hungarian", "mutual_nn"] = "nn_softmax"
-    n_hypotheses: int = Field(2500, gt=0, description="matches turned into RTUME hypotheses")
+    n_hypotheses: int = Field(5000, gt=0, description="matches turned into RTUME hypotheses (second pass)")
     first_pass_hypotheses: int = Field(1000, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="GEMM precision of the nearest-neighbour search")
+    precision: Literal["fp32", "bf16"] = Field(
+        "bf16", description="GEMM precision of the nearest-neighbour search (bf16: shortlist, then exact fp32 re-rank)")
 
 
 class SelectionConfig(_Section):
@@ -118,11 +124,15 @@ class SelectionConfig(_Section):
     coarse_points: int = Field(
         2000, gt=0, description="source points for the fast field-based scoring of all hypotheses"
     )
+    fine_points: int = Field(
+        10_000, gt=0, description="source points (of n_points) for the exact re-scoring of the refine_top best")
+    first_pass_coarse_points: int = Field(1000, gt=0, description="coarse_points of the first pass")
+    first_pass_fine_points: int = Field(5000, gt=0, description="fine_points of the first pass")
     refine_top: int = Field(10, gt=0, description="hypotheses rescored exactly with all n_points")
     agree_rre_deg: float = Field(5.0, gt=0, description="hypotheses within this and agree_rte_m of the winner agree")
     agree_rte_m: float = Field(2.0, gt=0)
     accept_confidence: float = Field(
-        0.5, ge=0, le=1, description="a first pass whose confidence (agreement) reaches this is accepted")
+        0.7, ge=0, le=1, description="a first pass whose confidence (agreement) reaches this is accepted")
 
 
 class RefinementConfig(_Section):
@@ -221,10 +231,12 @@ def preset(name: str) -> RegistrationConfig:
         return RegistrationConfig(preset="outdoor")
     if name == "indoor":
         return _scaled(
-            0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50
+            0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50,
+            **{"keypoints.first_pass": 0},  # one pass: the two-pass defaults were measured outdoors only
         )
     if name == "object":
         return _scaled(
-            0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50
+            0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50,
+            **{"keypoints.first_pass": 0},
         )
     raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from umereg.ume.distance import dpf_matrix, dpf_nearest
 
@@ -44,6 +43,8 @@ def match(
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, np.zeros(0)
     if method == "hungarian":
+        from scipy.optimize import linear_sum_assignment  # scipy.optimize costs ~1 s to import
+
         D = dpf_matrix(v_source, v_target).astype(np.float64)
         rows, cols = linear_sum_assignment(D)
         d = D[rows, cols]

@@ -70,6 +70,20 @@ def _threads(n: int):
         torch.set_num_threads(old_torch)
 
 
+@contextmanager
+def _torch_threads(n: int):
+    """Run torch with ``n`` threads inside (0 = leave as is)."""
+    if n <= 0:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 class _Timer:
     """Wall-clock seconds per stage, and CPU seconds (all threads) for load-independent comparisons."""
 
@@ -276,7 +290,7 @@ class Registrar:
         check_count(sem_points, name, cfg.min_points)
         origin = sem_points.mean(axis=0)
         local = sem_points - origin
-        with timer.stage("coloring"):
+        with timer.stage("coloring"), _torch_threads(cfg.coloring.threads):
             features = np.asarray(coloring(local, origin=origin), dtype=np.float32)
         if features.shape[0] != len(local) or features.ndim != 2:
             raise ValueError(f"coloring {coloring!r} returned shape {features.shape} for {len(local)} points")
@@ -340,8 +354,10 @@ class Registrar:
             first = self._first_pass()
             passes = []
             if first:
+                sel = cfg.selection.model_copy(update={"coarse_points": cfg.selection.first_pass_coarse_points,
+                                                       "fine_points": cfg.selection.first_pass_fine_points})
                 passes.append(self._pair(src.with_keypoints(first), tgt.with_keypoints(first),
-                                         cfg.matching.first_pass_hypotheses, timer, n_threads))
+                                         cfg.matching.first_pass_hypotheses, timer, n_threads, sel))
             if not passes or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence:
                 n = cfg.keypoints.n_keypoints
                 with timer.stage("descriptors"):
@@ -352,7 +368,7 @@ class Registrar:
                         f"no keypoint has a usable descriptor (valid: source {len(s_full.keypoints)}, target "
                         f"{len(t_full.keypoints)}): the clouds are too sparse or featureless for "
                         f"R = {cfg.descriptor.radius} m")
-                passes.append(self._pair(s_full, t_full, cfg.matching.n_hypotheses, timer, n_threads))
+                passes.append(self._pair(s_full, t_full, cfg.matching.n_hypotheses, timer, n_threads, cfg.selection))
             p = passes[-1]
             info["passes"] = len(passes)
             info["n_keypoints"] = p["n_keypoints"]
@@ -385,7 +401,7 @@ class Registrar:
         )
 
     def _pair(self, src: PreparedCloud, tgt: PreparedCloud, n_hypotheses: int, timer: "_Timer",
-              n_threads: int) -> dict[str, Any]:
+              n_threads: int, selection: Any) -> dict[str, Any]:
         """Matching, estimation and selection of one pass; the coarse answer."""
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, _MATCHING, len(src.keypoints), len(tgt.keypoints)])
@@ -400,7 +416,7 @@ class Registrar:
         with timer.stage("estimation"):
             R, t = rtume(src.descriptors[i_s], tgt.descriptors[i_t], src.keypoints[i_s], tgt.keypoints[i_t])
         with timer.stage("selection"):
-            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(), tgt.selection_target(), cfg.selection)
+            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(), tgt.selection_target(), selection)
             chosen = select(scorer, R, t)
         return {"R": R, "t": t, "i_s": i_s, "i_t": i_t, "d_pf": d_pf, "chosen": chosen, "source": src, "target": tgt,
                 "T_local_coarse": make_T(R[chosen.best], t[chosen.best]),

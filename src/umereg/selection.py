@@ -313,7 +313,7 @@ def select(scorer: FeatureCorrelationScorer, R: np.ndarray, t: np.ndarray) -> Se
         raise ValueError("no hypotheses to select from")
     scores = scorer.score_field(R, t, cfg.coarse_points)
     top = np.argsort(-scores, kind="stable")[: cfg.refine_top]
-    scores[top] = scorer.score(R[top], t[top])
+    scores[top] = scorer.score(R[top], t[top], cfg.fine_points)
     fine = scores[top]
     ranked = top[np.argsort(-fine, kind="stable")]
     best = int(ranked[0])

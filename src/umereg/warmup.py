@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import pkgutil
 import re
 import time
 import warnings
@@ -33,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-_NJIT = re.compile(r"@\s*(nb|numba)\.(njit|jit)\b")
+_NJIT = re.compile(r"^\s*@\s*(nb|numba)\.(njit|jit)\b", re.MULTILINE)  # a decorator line
 
 
 @dataclass
@@ -59,21 +58,20 @@ class WarmupReport:
 
 
 def kernel_modules() -> list[str]:
-    """Names of the package modules whose source defines a numba kernel (found by grep)."""
+    """Names of the package modules whose source defines a numba kernel (a grep of the
+    package's files: nothing is imported)."""
     import umereg
 
+    root = Path(umereg.__file__).resolve().parent
     names = []
-    for info in pkgutil.walk_packages(umereg.__path__, "umereg."):
-        if info.ispkg:
-            path = Path(info.module_finder.path) / info.name.rsplit(".", 1)[-1] / "__init__.py"
-        else:
-            path = Path(info.module_finder.path) / (info.name.rsplit(".", 1)[-1] + ".py")
+    for path in sorted(root.rglob("*.py")):
         try:
             text = path.read_text(encoding="utf-8")
         except OSError:
             continue
         if _NJIT.search(text):
-            names.append(info.name)
+            parts = path.relative_to(root.parent).with_suffix("").parts
+            names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
     return sorted(names)
 
 
@@ -251,9 +249,9 @@ def warmup(*, log: Callable[[str], None] | None = print, full: bool = True, forc
             say(f"  kernels only big inputs reach: skipped ({type(exc).__name__}: {exc})")
 
     for qual, disp in all_kernels.items():
-        if sum(disp._cache_misses.values()):
+        if sum(getattr(disp, "_cache_misses", {}).values()):
             report.compiled.append(qual)
-        elif sum(disp._cache_hits.values()) or _fresh_index(disp):  # callees load with their callers
+        elif sum(getattr(disp, "_cache_hits", {}).values()) or _fresh_index(disp):  # callees load with their callers
             report.loaded.append(qual)
         elif disp.targetoptions.get("inline") == "always":
             report.inlined.append(qual)

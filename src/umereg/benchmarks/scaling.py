@@ -177,10 +177,12 @@ def _numba_threads() -> int:
 def run_scaling(sizes: Sequence[int] = DEFAULT_SIZES, *, out_json: str | Path | None = None,
                 work_dir: str | Path = ".cache/scaling", kitti_root: str | Path | None = None,
                 preset: str = "outdoor", repeat: int = 3, timeout_s: float = 1800.0,
-                log=print) -> dict[str, Any]:
+                omp_wait_policy: str | None = None, log=print) -> dict[str, Any]:
     """For each size (and the real KITTI map when ``kitti_root`` holds sequence 00), write
     the map to ``work_dir`` and measure it in a fresh subprocess (``measure_prep``). Sizes
-    above 2 M points are measured once. Returns (and writes to ``out_json``) the records."""
+    above 2 M points are measured once. ``omp_wait_policy`` (e.g. ``"passive"``) is set as
+    ``OMP_WAIT_POLICY`` for the subprocesses: OpenMP's default spinning at barriers burns CPU
+    on a loaded machine (docs/timings.md). Returns (and writes to ``out_json``) the records."""
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     cases: list[tuple[str, int, Path]] = []
@@ -201,7 +203,10 @@ def run_scaling(sizes: Sequence[int] = DEFAULT_SIZES, *, out_json: str | Path | 
         cmd = [sys.executable, "-m", "umereg.benchmarks.scaling", "--one", str(path),
                "--preset", preset, "--repeat", str(reps)]
         log(f"{kind} {n}: {' '.join(cmd[1:])}")
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+        env = dict(os.environ)
+        if omp_wait_policy:
+            env["OMP_WAIT_POLICY"] = omp_wait_policy.upper()
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
         if proc.returncode != 0:
             rec = {"error": proc.stderr[-2000:], "returncode": proc.returncode}
         else:
@@ -210,6 +215,7 @@ def run_scaling(sizes: Sequence[int] = DEFAULT_SIZES, *, out_json: str | Path | 
         log(json.dumps(rec))
         records.append(rec)
     result = {"preset": preset, "cpu_count": os.cpu_count(), "records": records,
+              "omp_wait_policy": (omp_wait_policy or os.environ.get("OMP_WAIT_POLICY") or "default"),
               "python": sys.version.split()[0], "when": time.strftime("%Y-%m-%d %H:%M:%S")}
     if out_json is not None:
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)
@@ -257,7 +263,8 @@ def plot_scaling(result: dict[str, Any], out_png: str | Path) -> Path:
     ax2.grid(True, which="both", alpha=0.3)
     ax2.legend(fontsize=7)
     la = [r["loadavg"][0] for r in recs]
-    fig.suptitle(f"{result.get('cpu_count')} CPU cores shared; load average {min(la):.1f}–{max(la):.1f} during the runs",
+    fig.suptitle(f"{result.get('cpu_count')} CPU cores shared; load average {min(la):.1f}–{max(la):.1f} during the runs; "
+                 f"OMP_WAIT_POLICY {result.get('omp_wait_policy', 'default')}",
                  fontsize=9)
     fig.tight_layout()
     out_png = Path(out_png)

@@ -10,6 +10,9 @@
 * medians, mean CRE, timings (``median_time_s`` is the method's wall time per pair,
   loading excluded), the same for the coarse estimate when the method reports one;
 * ``by_rotation`` / ``by_distance`` / ``by_overlap`` — the same block per GT bin;
+  ``by_distance_wide`` ([0,10), [10,20), [20,30), [30,50), [50,inf)) and
+  ``by_overlap_wide`` ([0,0.3), [0.3,0.5), [0.5,1]) repeat it in the hard-pairs issue's
+  wider bins (overlap ones only when the pairs' metadata has ``overlap``);
 * for 3DMatch: ``inlier_ratio`` (putative correspondences within 10 cm under GT, mean
   over pairs) and ``rr_rmse`` (share with RMSE < 0.2 m under GT, RMSE over the source
   points).
@@ -26,6 +29,8 @@ from umereg.metrics import KITTI_5DEG_2M, NORMAL_PRECISION, STRICT_PRECISION
 ROTATION_BINS = ((0, 30), (30, 60), (60, 90), (90, 120), (120, 150), (150, 180))
 DISTANCE_BINS = ((0, 5), (5, 10), (10, 20), (20, 30), (30, 40), (40, 50), (50, float("inf")))
 OVERLAP_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.0))
+DISTANCE_BINS_WIDE = ((0, 10), (10, 20), (20, 30), (30, 50), (50, float("inf")))
+OVERLAP_BINS_WIDE = ((0.0, 0.3), (0.3, 0.5), (0.5, 1.0))
 RMSE_THRESHOLD_3DMATCH = 0.2
 
 
@@ -123,6 +128,9 @@ def summarize(records: Sequence[dict[str, Any]], kind: str | None = None, **info
     out["by_distance"] = _binned(recs, "distance_m", DISTANCE_BINS, kind)
     if any("overlap" in (r.get("metadata") or {}) for r in recs):
         out["by_overlap"] = _binned(recs, "overlap", OVERLAP_BINS, kind)
+    out["by_distance_wide"] = _binned(recs, "distance_m", DISTANCE_BINS_WIDE, kind)
+    if any("overlap" in (r.get("metadata") or {}) for r in recs):
+        out["by_overlap_wide"] = _binned(recs, "overlap", OVERLAP_BINS_WIDE, kind)
     return json_clean(out)
 
 
@@ -180,7 +188,8 @@ def summary_table(summaries: Sequence[dict[str, Any]], labels: Sequence[str], ti
     for key, name, how in TABLE_ROWS:
         if any(s.get(key) is not None for s in summaries):
             table.add_row(name, *[fmt(s.get(key), how) for s in summaries])
-    for group, title_ in (("by_rotation", "rotation"), ("by_distance", "distance m"), ("by_overlap", "overlap")):
+    for group, title_ in (("by_rotation", "rotation"), ("by_distance", "distance m"), ("by_overlap", "overlap"),
+                          ("by_distance_wide", "distance m (wide)"), ("by_overlap_wide", "overlap (wide)")):
         labels_ = []
         for s in summaries:
             for b in (s.get(group) or {}):

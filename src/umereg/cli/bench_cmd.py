@@ -34,7 +34,7 @@ def _csv(value: str | None) -> list[str] | None:
 @app.command("bench")
 def bench_command(
     dataset: str = typer.Option(..., help="kitti | nuscenes | 3dmatch | synthetic | pairs"),
-    benchmark: str = typer.Option(..., help="list file or name (synthetic: kitti | rotkitti | lokitti | consecutive)"),
+    benchmark: str = typer.Option(..., help="list file or name (synthetic: kitti | rotkitti | lokitti | consecutive | tilted | fov | beams32 | beams16)"),
     root: Optional[Path] = typer.Option(None, help="dataset root (KITTI: the folder holding sequences/); synthetic: the cache"),
     out: Path = typer.Option(..., help="run directory (results.jsonl, summary.json, plots); reruns resume"),
     method: str = typer.Option("umereg", help="umereg | fpfh-ransac | identity | a registered method"),
@@ -128,9 +128,11 @@ def make_benchmark_command(
     err = Console(stderr=True)
     try:
         if dataset == "synthetic":
-            from umereg.benchmarks.synthetic import ensure_synthetic_benchmark
+            from umereg.benchmarks.synthetic import ensure_synthetic_benchmark, spec_for_lists
 
-            path = ensure_synthetic_benchmark(root, rebuild=rebuild, console=err)
+            # --kinds tilted,fov,beams32,beams16 builds the hard benchmark (synthetic_hard_v1)
+            spec = spec_for_lists(_csv(kinds))
+            path = ensure_synthetic_benchmark(root, rebuild=rebuild, console=err, spec=spec)
             man = json.loads((path / "manifest.json").read_text())
             Console().print_json(json.dumps({"root": str(path), "lists": man.get("lists"),
                                              "composition": man.get("composition")}))
