@@ -135,7 +135,7 @@ for line in sys.stdin:
 def _worker_env() -> dict[str, str]:
     env = dict(os.environ)
     env.update(OMP_WAIT_POLICY="PASSIVE", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
-               NUMBA_NUM_THREADS="1")  # fmt: skip
+               NUMBA_NUM_THREADS="1", MALLOC_ARENA_MAX="2")  # fmt: skip
     return env
 
 

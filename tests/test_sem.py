@@ -379,7 +379,7 @@ def _synthetic_map(n: int, seed: int = 0) -> np.ndarray:
 
 
 _MEMORY_CHILD = """
-import json, os, resource, sys, time
+import json, os, sys, time
 import numpy as np
 from umereg.config import SEMConfig
 from umereg.sem import equalize, resolve_method
@@ -394,7 +394,9 @@ before = rss()
 t0, c0 = time.perf_counter(), time.process_time()
 out = equalize(p, SEMConfig())
 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss over from the (large) pytest parent
+with open("/proc/self/status") as f:
+    peak = next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")) / 1024
 print(json.dumps(dict(before=before, peak=peak, wall=wall, cpu=cpu, n_out=len(out),
                       method=resolve_method(p, SEMConfig())[0])))
 """

@@ -14,7 +14,7 @@ import time
 import pytest
 
 HEAVY = ("torch", "numba", "scipy", "numpy", "pydantic", "rich", "umereg.pipeline", "umereg.api")
-COMMANDS = ("register", "demo", "bench", "compare", "make-benchmark", "sem", "simulate", "train", "warmup")
+COMMANDS = ("register", "demo", "bench", "compare", "make-benchmark", "sem", "simulate", "train", "warmup", "bench-speed")
 
 
 def _loaded_after(code: str) -> set[str]:

@@ -21,6 +21,8 @@ _LAZY: dict[str, str] = {
     "register": "umereg.api",
     "preset": "umereg.config",
     "Pipeline": "umereg.pipeline",
+    "Registrar": "umereg.pipeline",
+    "PreparedCloud": "umereg.pipeline",
     "RegistrationConfig": "umereg.config",
     "RegistrationResult": "umereg.result",
     "UmeregError": "umereg.errors",
@@ -32,6 +34,8 @@ __all__ = [
     "register",
     "preset",
     "Pipeline",
+    "Registrar",
+    "PreparedCloud",
     "RegistrationConfig",
     "RegistrationResult",
     "UmeregError",
@@ -43,7 +47,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the real names
     from umereg.api import register
     from umereg.config import RegistrationConfig, preset
     from umereg.errors import DegenerateInputError, InputError, UmeregError
-    from umereg.pipeline import Pipeline
+    from umereg.pipeline import Pipeline, PreparedCloud, Registrar
     from umereg.result import RegistrationResult
 
 

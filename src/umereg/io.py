@@ -292,7 +292,7 @@ def _pcd_header_problem(exc: BaseException) -> str:
 
 _PCD_TYPES = {("F", 4), ("F", 8), ("U", 1), ("U", 2), ("U", 4), ("U", 8), ("I", 1), ("I", 2), ("I", 4), ("I", 8)}
 _PCD_MAX_VALUES = 10_000  # values per point (sum of COUNT); PCL's largest descriptors hold a few hundred
-_PCD_MAX_HEADER_LINE = 1 << 16
+_PCD_MAX_HEADER_LINE = 1 << 20
 _LZF_MAX_RATIO = 100  # LZF expands at most ~88x (a 3-byte back-reference copies <= 264 bytes)
 
 
@@ -322,15 +322,15 @@ def _check_pcd_header(path: Path, size: int) -> None:
             if line.startswith("DATA") or len(lines) >= 10:
                 break
         data_offset = fh.tell()
-    if not lines or not lines[-1].startswith("DATA"):
-        raise _err(path, "invalid PCD header: no DATA line in the first 10 header lines "
-                         "(VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT VIEWPOINT POINTS DATA)")  # fmt: skip
     try:
         md = MetaData.parse_header(lines)
     except Exception as exc:
         if type(exc).__name__ == "ValidationError":
             raise _err(path, _pcd_header_problem(exc)) from exc
         raise _err(path, f"invalid PCD header ({_one_line(exc)})") from exc
+    if not lines or not lines[-1].startswith("DATA"):  # pypcd4 would assume binary_compressed
+        raise _err(path, "invalid PCD header: no DATA line in the first 10 header lines "
+                         "(VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT VIEWPOINT POINTS DATA)")  # fmt: skip
     lengths = {"FIELDS": len(md.fields), "SIZE": len(md.size), "TYPE": len(md.type), "COUNT": len(md.count)}
     if len(set(lengths.values())) != 1:
         raise _err(path, "invalid PCD header: " + ", ".join(f"{k} has {v}" for k, v in lengths.items())
@@ -507,9 +507,55 @@ def _ply_ascii_fast(path: Path):
     return columns
 
 
+_PLY_MAX_HEADER = 1 << 20
+
+
+def _check_ply_sizes(path: Path, size: int) -> None:
+    """Check every element count of a PLY header against the bytes that follow it, so
+    that an absurd count (``element vertex 1000000000000``) is a clear error instead of
+    an allocation: each row needs at least its scalar bytes plus one length per list
+    (binary), or one character and a separator per property (ASCII)."""
+    import plyfile
+
+    with open(path, "rb") as fh:
+        if fh.readline(8).rstrip(b"\r\n") != b"ply":
+            raise _err(path, "not a PLY file (first line is not 'ply')")
+        fh.seek(0)
+        if b"end_header" not in fh.read(_PLY_MAX_HEADER):
+            raise _err(path, f"corrupt or truncated PLY header (no 'end_header' in the first {_PLY_MAX_HEADER} bytes)")
+        fh.seek(0)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                header = plyfile.PlyData._parse_header(fh)
+        except (plyfile.PlyParseError, ValueError, KeyError, IndexError, UnicodeDecodeError) as exc:
+            raise _err(path, f"corrupt PLY header ({_one_line(exc)})") from exc
+        avail = size - fh.tell()
+    need = 0
+    for element in header.elements:
+        props = element.properties
+        if header.text:
+            row = 2 * len(props)
+        else:
+            row = 0
+            for prop in props:
+                if isinstance(prop, plyfile.PlyListProperty):
+                    row += np.dtype(prop.list_dtype()[0]).itemsize
+                else:
+                    row += np.dtype(prop.dtype()).itemsize
+        need += element.count * row
+        if need > avail + 1:
+            raise _err(
+                path,
+                f"corrupt or truncated PLY: header declares {element.count} '{element.name}' elements "
+                f"(at least {need} bytes of data), {avail} bytes follow the header",
+            )
+
+
 def _read_ply(path: Path):
     import plyfile
 
+    _check_ply_sizes(path, path.stat().st_size)
     columns = _ply_ascii_fast(path)
     if columns is None:
         try:
@@ -532,23 +578,33 @@ def _read_ply(path: Path):
     return _split_columns(path, columns, "PLY vertex element")
 
 
+_MAX_COLUMNS = 10_000  # columns of a plain (N, k) array: x y z and attributes
+
+
 def _array_columns(path: Path, arr: np.ndarray, what: str):
     """(points, attributes) from a numeric (N, >=3) array or a structured array."""
     if arr.dtype.names:
+        if arr.ndim != 1:
+            raise _err(path, f"{what} is a structured array of shape {arr.shape}, expected 1-D")
+        for name in arr.dtype.names:
+            if name.lower() in ("x", "y", "z"):
+                ft = arr.dtype.fields[name][0]
+                if ft.kind not in "biuf" or ft.shape:
+                    raise _err(path, f"{what}: field {name!r} has dtype {ft}, expected one number per point")
         columns = {}
         for name in arr.dtype.names:
             col = np.asarray(arr[name])
             if col.ndim == 1 or (col.ndim == 2 and col.shape[0] == arr.shape[0]):
                 columns[name] = _native(col)
-        if arr.ndim != 1:
-            raise _err(path, f"{what} is a structured array of shape {arr.shape}, expected 1-D")
         return _split_columns(path, columns, what)
     if arr.dtype.kind not in "biuf":
         raise _err(path, f"{what} has non-numeric dtype {arr.dtype}")
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise _err(path, f"{what} has shape {arr.shape}, expected (N, 3) or (N, >3) with x y z first")
+    if arr.shape[1] > _MAX_COLUMNS:
+        raise _err(path, f"{what} has shape {arr.shape}: more than {_MAX_COLUMNS} columns is not a point cloud")
     points = arr[:, :3].astype(np.float64)
-    attrs = {f"col{j}": _native(arr[:, j]) for j in range(3, arr.shape[1])}
+    attrs = {f"col{j}": _native(arr[:, j]) for j in range(3, arr.shape[1])} if len(arr) else {}
     return points, attrs
 
 
@@ -559,12 +615,55 @@ def _check_magic(path: Path, magic: bytes, what: str) -> None:
         raise _err(path, f"not a valid {what} file (missing the {what} signature)")
 
 
+def _npy_header(fh) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the header of a .npy stream positioned at its start; leaves
+    the stream at the first data byte. Raises ValueError / EOFError for a bad header."""
+    fmt = np.lib.format
+    version = fmt.read_magic(fh)
+    if version == (1, 0):
+        shape, _, dtype = fmt.read_array_header_1_0(fh)
+    elif version == (2, 0):
+        shape, _, dtype = fmt.read_array_header_2_0(fh)
+    else:
+        reader = getattr(fmt, "_read_array_header", None)
+        if reader is None:
+            from numpy.lib import _format_impl
+
+            reader = _format_impl._read_array_header
+        shape, _, dtype = reader(fh, version)
+    return tuple(int(d) for d in shape), dtype
+
+
+def _check_npy_data(path: Path, shape: tuple[int, ...], dtype: np.dtype, avail: int, what: str) -> None:
+    """Reject a .npy header whose array cannot fit in the bytes that follow it (checked
+    before numpy allocates it) or that holds pickled objects."""
+    if dtype.hasobject:
+        raise _err(path, "holds Python objects (pickled); only numeric arrays are supported")
+    n = 1
+    for d in shape:
+        n *= d
+    nbytes = n * dtype.itemsize
+    if nbytes > avail:
+        raise _err(
+            path,
+            f"truncated or corrupt {what}: header says shape {shape} of {dtype.str} ({nbytes} bytes), "
+            f"{avail} bytes of data follow",
+        )
+
+
 def _read_npy(path: Path):
     with open(path, "rb") as fh:
         head = fh.read(6)
     if head[:4] == b"PK\x03\x04":
         raise _err(path, "is a .npz archive, not a .npy array: rename it to .npz")
     _check_magic(path, b"\x93NUMPY", ".npy")
+    try:
+        with open(path, "rb") as fh:
+            shape, dtype = _npy_header(fh)
+            avail = path.stat().st_size - fh.tell()
+    except (ValueError, EOFError, SyntaxError, TypeError) as exc:
+        raise _err(path, f"not a valid .npy file ({_one_line(exc)})") from exc
+    _check_npy_data(path, shape, dtype, avail, ".npy")
     try:
         arr = np.load(path, allow_pickle=False)
     except ValueError as exc:
@@ -576,44 +675,87 @@ def _read_npy(path: Path):
     return _array_columns(path, arr, "array")
 
 
+_DEFLATE_MAX_RATIO = 1100  # deflate expands at most ~1032x
+
+
+def _npz_member_header(path: Path, zf, info, archive_size: int):
+    """(shape, dtype) of one .npz member, with its declared sizes checked against the
+    archive, or None when the member is not a .npy array."""
+    if info.flag_bits & 0x1:
+        raise _err(path, f"member {info.filename!r} is encrypted")
+    if info.compress_size > archive_size or info.file_size > _DEFLATE_MAX_RATIO * info.compress_size + 1024:
+        raise _err(
+            path,
+            f"corrupt .npz: member {info.filename!r} claims {info.file_size} bytes from {info.compress_size} "
+            f"compressed bytes in a {archive_size}-byte archive",
+        )
+    with zf.open(info) as fh:
+        if fh.read(6) != b"\x93NUMPY":
+            return None
+    with zf.open(info) as fh:
+        shape, dtype = _npy_header(fh)
+        offset = fh.tell()
+    _check_npy_data(path, shape, dtype, info.file_size - offset, f".npz member {info.filename!r}")
+    return shape, dtype
+
+
+def _npz_member(path: Path, zf, info) -> np.ndarray:
+    with zf.open(info) as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
 def _read_npz(path: Path):
+    import zipfile
+    import zlib
+
     with open(path, "rb") as fh:
         head = fh.read(6)
     if head == b"\x93NUMPY":
         raise _err(path, "is a single .npy array, not a .npz archive: rename it to .npy")
     _check_magic(path, b"PK\x03\x04", ".npz")
+    size = path.stat().st_size
+    bad = (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError, NotImplementedError, RuntimeError,
+           struct.error, UnicodeDecodeError, SyntaxError, TypeError)  # fmt: skip
     try:
-        archive = np.load(path, allow_pickle=False)
-    except (ValueError, EOFError, OSError) as exc:
+        zf = zipfile.ZipFile(path)
+    except (ValueError, *bad) as exc:
         raise _err(path, f"not a valid .npz file ({_one_line(exc)})") from exc
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise _err(path, "not a valid .npz archive")
-    with archive:
-        keys = list(archive.files)
-        key = next((k for k in ("points", "xyz") if k in keys), None)
-        if key is None:
-            if len(keys) != 1:
-                raise _err(
-                    path,
-                    f"holds {len(keys)} arrays ({', '.join(keys) or 'none'}) and none is named "
-                    "'points' or 'xyz': cannot tell which one is the cloud",
-                )
-            key = keys[0]
+    with zf:
         try:
-            main = archive[key]
+            members = {}
+            for info in zf.infolist():  # numpy's keys: member names without '.npy'
+                members[info.filename[:-4] if info.filename.endswith(".npy") else info.filename] = info
+            keys = list(members)
+            key = next((k for k in ("points", "xyz") if k in keys), None)
+            if key is None:
+                if len(keys) != 1:
+                    raise _err(
+                        path,
+                        f"holds {len(keys)} arrays ({', '.join(keys) or 'none'}) and none is named "
+                        "'points' or 'xyz': cannot tell which one is the cloud",
+                    )
+                key = keys[0]
+            if _npz_member_header(path, zf, members[key], size) is None:
+                raise _err(path, f"member {members[key].filename!r} is not a .npy array")
+            main = _npz_member(path, zf, members[key])
             points, attrs = _array_columns(path, main, f"array {key!r}")
             n = points.shape[0]
             for other in keys:
                 if other == key or other in attrs:
                     continue
-                extra = archive[other]
-                if extra.dtype.kind in "biuf" and extra.ndim >= 1 and extra.shape[0] == n:
-                    attrs[other] = _native(extra)
+                header = _npz_member_header(path, zf, members[other], size)
+                if header is None:
+                    continue
+                shape, dtype = header
+                if dtype.kind in "biuf" and len(shape) >= 1 and shape[0] == n:
+                    attrs[other] = _native(_npz_member(path, zf, members[other]))
         except ValueError as exc:
+            if isinstance(exc, InputError):
+                raise
             if "pickle" in str(exc).lower():
                 raise _err(path, "holds Python objects (pickled); only numeric arrays are supported") from exc
             raise _err(path, f"corrupt .npz ({_one_line(exc)})") from exc
-        except (EOFError, OSError, KeyError) as exc:
+        except bad as exc:
             raise _err(path, f"corrupt .npz ({_one_line(exc)})") from exc
     return points, attrs
 
@@ -690,16 +832,159 @@ _LAS_DIMS = (
 )  # fmt: skip
 
 
+_LAZ_MAX_RATIO = 10_000  # LAZ of identical points compresses ~2800x; real scans 5-15x
+
+
+def _check_las_header(path: Path, size: int) -> None:
+    """Check the sizes in a LAS/LAZ header against the file before laspy reads it: header
+    and VLR sizes, the point count x record length (and, for LAZ, the chunk table), so
+    that a corrupt header is a clear error, not a giant allocation or a decoder abort."""
+    with open(path, "rb") as fh:
+        head = fh.read(375)
+        if len(head) < 227 or head[:4] != b"LASF":
+            raise _err(path, "not a LAS file (missing the LASF signature or header shorter than 227 bytes)")
+        minor = head[25]
+        header_size, point_offset, n_vlrs = struct.unpack_from("<HII", head, 94)
+        point_format, record_length, legacy_count = struct.unpack_from("<BHI", head, 104)
+        if header_size < {3: 235}.get(minor, 375 if minor >= 4 else 227) or header_size > size:
+            raise _err(path, f"corrupt LAS header: header size {header_size} bytes (file: {size})")
+        if point_offset < header_size or point_offset > size:
+            raise _err(path, f"corrupt LAS header: offset to point data {point_offset} outside "
+                             f"{header_size}..{size}")  # fmt: skip
+        if n_vlrs * 54 > point_offset - header_size:
+            raise _err(path, f"corrupt LAS header: {n_vlrs} VLRs cannot fit in the "
+                             f"{point_offset - header_size} bytes before the points")  # fmt: skip
+        laszip_vlr = None
+        pos = header_size
+        for _ in range(n_vlrs):
+            fh.seek(pos)
+            vlr = fh.read(54)
+            (length,) = struct.unpack_from("<H", vlr, 20)
+            if pos + 54 + length > point_offset:
+                raise _err(path, f"corrupt LAS header: a VLR of {length} bytes at {pos} runs past the "
+                                 f"point data at {point_offset}")  # fmt: skip
+            if vlr[2:18].rstrip(b"\x00") == b"laszip encoded" and length >= 16:
+                laszip_vlr = fh.read(length)
+            pos += 54 + length
+        count = legacy_count
+        if minor >= 4 and header_size >= 375:
+            n_evlrs = struct.unpack_from("<I", head, 243)[0]
+            evlr_offset = struct.unpack_from("<Q", head, 235)[0]
+            count = struct.unpack_from("<Q", head, 247)[0]
+            if n_evlrs:
+                if evlr_offset < point_offset or evlr_offset + 60 * n_evlrs > size:
+                    raise _err(path, f"corrupt LAS header: {n_evlrs} extended VLRs at {evlr_offset} do not fit "
+                                     f"in the {size}-byte file")  # fmt: skip
+                pos = evlr_offset
+                for _ in range(n_evlrs):
+                    fh.seek(pos)
+                    (length,) = struct.unpack_from("<Q", fh.read(60).ljust(60, b"\x00"), 20)
+                    pos += 60 + length
+                    if pos > size:
+                        raise _err(path, f"corrupt LAS file: an extended VLR of {length} bytes runs past "
+                                         f"the end of the file")  # fmt: skip
+        row = max(record_length, 1)
+        data = size - point_offset
+        compressed = bool(point_format & 0xC0)
+        if not compressed:
+            if count * row > data:
+                raise _err(path, f"truncated LAS: header says {count} points of {record_length} bytes "
+                                 f"({count * row} bytes), {data} bytes follow the header")  # fmt: skip
+            return
+        if count * row > _LAZ_MAX_RATIO * data + (1 << 20):
+            raise _err(path, f"corrupt LAZ header: {count} points of {record_length} bytes cannot come from "
+                             f"{data} compressed bytes")  # fmt: skip
+        if count == 0 or data < 8:
+            return
+        fh.seek(point_offset)
+        (table,) = struct.unpack("<q", fh.read(8))
+        if table == -1 and size >= 8:  # written at the end by a writer that could not seek back
+            fh.seek(size - 8)
+            (table,) = struct.unpack("<q", fh.read(8))
+        if table < point_offset + 8 or table + 8 > size:
+            raise _err(path, f"corrupt LAZ: chunk table offset {table} outside the point data "
+                             f"({point_offset + 8}..{size - 8})")  # fmt: skip
+        fh.seek(table)
+        _, n_chunks = struct.unpack("<II", fh.read(8))
+        if n_chunks > table - point_offset:
+            raise _err(path, f"corrupt LAZ: chunk table lists {n_chunks} chunks in {table - point_offset} "
+                             "bytes of compressed points")  # fmt: skip
+        if laszip_vlr is None:
+            raise _err(path, "corrupt LAZ: compressed point format but no 'laszip encoded' VLR")
+        try:
+            import lazrs
+        except ImportError:
+            return  # laspy reports the missing backend
+        try:  # the decoder sizes its buffers from the table: check it first
+            vlr = lazrs.LazVlr(laszip_vlr)
+            fh.seek(point_offset)
+            chunks = lazrs.read_chunk_table(fh, vlr)
+        except (KeyboardInterrupt, SystemExit, MemoryError):
+            raise
+        except BaseException as exc:  # LazrsError, or a pyo3 PanicException (a BaseException)
+            raise _err(path, f"corrupt LAZ chunk table ({_one_line(exc)})") from exc
+        if chunks is None:
+            return
+        total_bytes = sum(int(b) for _, b in chunks)
+        total_points = sum(int(c) for c, _ in chunks)
+        if total_bytes > table - point_offset - 8:
+            raise _err(path, f"corrupt LAZ: chunk table lists {total_bytes} compressed bytes, the file has "
+                             f"{table - point_offset - 8}")  # fmt: skip
+        if count > total_points:
+            raise _err(path, f"corrupt LAZ: header says {count} points, the chunk table holds {total_points}")
+        _check_laz_chunks(path, fh, laszip_vlr, chunks, point_offset + 8, record_length)
+
+
+# LASzip v3 ("layered") items: number of layers whose byte counts open each chunk
+_LAZ_LAYERS = {10: lambda size: 9, 11: lambda size: 1, 12: lambda size: 2, 13: lambda size: 1, 14: lambda size: size}
+
+
+def _check_laz_chunks(path: Path, fh, laszip_vlr: bytes, chunks, start: int, record_length: int) -> None:
+    """The LAZ decoder reserves a chunk's points x point size, and for layered (LAS 1.4
+    point formats) items each layer's declared byte count, before reading them: check
+    both against the chunk's compressed bytes, so a corrupt file cannot make it allocate
+    gigabytes (or abort the process when the allocation fails)."""
+    if len(laszip_vlr) < 34:
+        raise _err(path, "corrupt LAZ: 'laszip encoded' VLR shorter than 34 bytes")
+    (n_items,) = struct.unpack_from("<H", laszip_vlr, 32)
+    if len(laszip_vlr) < 34 + 6 * n_items:
+        raise _err(path, f"corrupt LAZ: 'laszip encoded' VLR lists {n_items} items in {len(laszip_vlr)} bytes")
+    items = [struct.unpack_from("<HHH", laszip_vlr, 34 + 6 * i) for i in range(n_items)]
+    item_size = max(sum(size for _, size, _ in items), record_length, 1)
+    layered = any(kind in _LAZ_LAYERS for kind, _, _ in items)
+    n_layers = sum(_LAZ_LAYERS[kind](size) for kind, size, _ in items if kind in _LAZ_LAYERS)
+    raw_first = sum(size for _, size, _ in items)
+    for k, (n_points, n_bytes) in enumerate(chunks):
+        n_points, n_bytes = int(n_points), int(n_bytes)
+        if n_points * item_size > _LAZ_MAX_RATIO * n_bytes + (64 << 20):
+            raise _err(path, f"corrupt LAZ: chunk {k} of {n_points} points cannot come from {n_bytes} bytes")
+        if layered and n_bytes:
+            head = raw_first + 4 + 4 * n_layers
+            fh.seek(start + raw_first)
+            block = fh.read(4 + 4 * n_layers)
+            if head > n_bytes or len(block) < 4 + 4 * n_layers:
+                raise _err(path, f"corrupt LAZ: chunk {k} ({n_bytes} bytes) is shorter than its layer table")
+            in_chunk, *layers = struct.unpack(f"<I{n_layers}I", block)
+            if in_chunk > n_points or sum(layers) > n_bytes - head:
+                raise _err(path, f"corrupt LAZ: chunk {k} declares {in_chunk} points and {sum(layers)} bytes of "
+                                 f"layers in {n_bytes - head} bytes")  # fmt: skip
+        start += n_bytes
+
+
 def _read_las(path: Path):
     try:
         import laspy
     except ImportError as exc:
         raise _err(path, f"reading .las/.laz needs laspy: {_LAS_HINT}") from exc
+    _check_las_header(path, path.stat().st_size)
     try:
         las = laspy.read(str(path))
-    except Exception as exc:
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except BaseException as exc:  # laspy errors, lazrs errors and pyo3 PanicExceptions
         text = str(exc)
-        if "LazBackend" in text or "lazrs" in text.lower() or "laszip" in text.lower():
+        no_backend = "LazBackend" in text or "lazrs" in text.lower() or "laszip" in text.lower()
+        if no_backend and path.suffix.lower() == ".laz" and not laspy.LazBackend.detect_available():
             raise _err(path, f"reading .laz needs the lazrs backend: {_LAS_HINT}") from exc
         raise _err(path, f"corrupt or truncated LAS/LAZ ({_one_line(exc)})") from exc
     points = np.column_stack(

@@ -40,7 +40,7 @@ from umereg.estimation import rtume
 from umereg.geometry import make_T, translation_T
 from umereg.inputs import as_points
 from umereg.matching import match
-from umereg.refinement import IcpCloud, fitness_prepared, prepare_icp, refine_prepared
+from umereg.refinement import IcpCloud, alignment_stats, fitness_prepared, prepare_icp, refine_prepared
 from umereg.result import RegistrationResult
 from umereg.selection import (
     FeatureCorrelationScorer,
@@ -375,6 +375,7 @@ class Registrar:
             with timer.stage("refinement"):
                 T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
                 fit = fitness_prepared(src.icp, tgt.icp, T_local, cfg.refinement.max_correspondence, n_threads)
+                info["signals"] = _signals(p, T_local, src, tgt, cfg, n_threads)
 
         compose = lambda T: translation_T(tgt.origin) @ T @ translation_T(-src.origin)  # noqa: E731
         timer.timings["total"] = time.perf_counter() - t_start
@@ -428,6 +429,40 @@ class Registrar:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise InputError(f"the prepared {name} cloud was made with other settings ({', '.join(diff)}); "
                              "prepare it with this Registrar")
+
+
+def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud, cfg: RegistrationConfig,
+             n_threads: int) -> dict[str, float]:
+    """Cheap evidence on whether the answer is right (inputs of a trust model): how the
+    winner's score stands against the best hypothesis that disagrees with it, how far ICP
+    moved the coarse answer, and how well the clouds lie on each other after it."""
+    from umereg.metrics import rre_deg, rte
+
+    chosen, R, t = p["chosen"], p["R"], p["t"]
+    sel = cfg.selection
+    best = chosen.best
+    ranked = chosen.refined
+    e_r = rre_deg(R[ranked], R[best][None])
+    e_t = rte(t[ranked], t[best][None])
+    other = ranked[(e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)]
+    s_best = float(chosen.scores[best])
+    s_other = float(chosen.scores[other[0]]) if len(other) else 0.0
+    coarse = p["T_local_coarse"]
+    move_r = float(rre_deg(T_local[:3, :3][None], coarse[:3, :3][None])[0])
+    move_t = float(np.linalg.norm(T_local[:3, 3] - coarse[:3, 3]))
+    d = cfg.refinement.max_correspondence
+    out = {
+        "score": s_best, "score_runner_up": s_other,
+        "score_margin": (s_best - s_other) / max(abs(s_best), 1e-12),
+        "agreement": float(chosen.confidence), "icp_move_deg": move_r, "icp_move_m": move_t,
+        "n_keypoints_min": float(min(len(p["source"].keypoints), len(p["target"].keypoints))),
+        "match_dpf_median": float(np.median(p["d_pf"])),
+        "sem_points_ratio": float(min(len(src.points), len(tgt.points)) / max(len(src.points), len(tgt.points))),
+    }
+    out.update(alignment_stats(src.icp, tgt.icp, T_local, (d, 3 * d, 1.0), n_threads))
+    rev = alignment_stats(tgt.icp, src.icp, np.linalg.inv(T_local), (d,), n_threads)
+    out["fitness_reverse"] = rev[f"fitness@{d:g}"]
+    return out
 
 
 def _preparation_fields(cfg: RegistrationConfig) -> dict[str, Any]:

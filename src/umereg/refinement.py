@@ -75,6 +75,20 @@ def fitness_prepared(source: IcpCloud, target: IcpCloud, T_target_source: np.nda
     return float(np.mean(np.sqrt(np.asarray(sq)) <= max_distance))
 
 
+def alignment_stats(source: IcpCloud, target: IcpCloud, T_target_source: np.ndarray, radii: tuple[float, ...],
+                    n_threads: int = 1) -> dict[str, float]:
+    """How well the voxelised source lies on the target after T: the share of its points
+    within each radius of a target point (``fitness@r``) and the RMS distance of those
+    within the smallest radius (``inlier_rmse``)."""
+    moved = np.ascontiguousarray(transform_points(T_target_source, source.points), dtype=np.float64)
+    _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=max(1, n_threads))
+    d = np.sqrt(np.asarray(sq))
+    out = {f"fitness@{r:g}": float(np.mean(d <= r)) for r in radii}
+    inl = d[d <= min(radii)]
+    out["inlier_rmse"] = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("nan")
+    return out
+
+
 def refine(
     source_points: np.ndarray,
     target_points: np.ndarray,

@@ -144,6 +144,40 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _rows(folder: Path) -> list[dict]:
+    return [json.loads(x) for x in (Path(folder) / "rows.jsonl").read_text().splitlines() if x.strip()]
+
+
+def compare_markdown(before: Path, after: Path) -> str:
+    """Before/after tables on the pairs both runs hold: failure classes per list, RR by
+    distance bin and by overlap bin."""
+    b = {(r["list"], r["id"]): r for r in _rows(before)}
+    a = {(r["list"], r["id"]): r for r in _rows(after)}
+    keys = sorted(set(b) & set(a))
+    out = ["| list | pairs | RR normal before → after | " + " | ".join(f"{c} before → after" for c in CLASSES) + " |",
+           "|---|---|---|" + "---|" * len(CLASSES)]
+    for name in sorted({k[0] for k in keys}):
+        ks = [k for k in keys if k[0] == name]
+        rb = sum(b[k]["ok"] for k in ks) / len(ks)
+        ra = sum(a[k]["ok"] for k in ks) / len(ks)
+        cells = [f"{sum(b[k]['class'] == c for k in ks)} → {sum(a[k]['class'] == c for k in ks)}" for c in CLASSES]
+        out.append(f"| {name} | {len(ks)} | {100 * rb:.1f} → {100 * ra:.1f} % | " + " | ".join(cells) + " |")
+
+    def binned(field: str, edges: list[float], unit: str) -> list[str]:
+        lines = [f"| {field} bin | pairs | RR normal before | RR normal after |", "|---|---|---|---|"]
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            ks = [k for k in keys if b[k].get(field) is not None and lo <= b[k][field] < hi]
+            if not ks:
+                continue
+            lines.append(f"| {lo:g}–{hi:g} {unit} | {len(ks)} | {100 * np.mean([b[k]['ok'] for k in ks]):.1f} % | "
+                         f"{100 * np.mean([a[k]['ok'] for k in ks]):.1f} % |")
+        return lines
+
+    out += ["", *binned("distance_m", [0, 10, 20, 30, 40, 50, 80], "m"), "",
+            *binned("overlap", [0, 0.2, 0.3, 0.5, 0.7, 1.01], "")]
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     from umereg.benchmarks.synthetic import open_synthetic
     from umereg.cli.app import parse_overrides
@@ -152,10 +186,17 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--lists", nargs="+", default=["kitti", "rotkitti", "lokitti"])
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path)
     ap.add_argument("--every", type=int, default=1, help="every k-th pair of each list")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
+    ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"),
+                    help="print before/after tables of two finished runs (no registration)")
     a = ap.parse_args(argv)
+    if a.compare:
+        print(compare_markdown(*a.compare))
+        return 0
+    if a.out is None:
+        ap.error("--out is required")
     a.out.mkdir(parents=True, exist_ok=True)
     cfg = preset("outdoor").with_overrides(**parse_overrides(a.set))
     cfg.save(a.out / "config.json")

@@ -109,7 +109,17 @@ def sim_map(n_points: int, *, world_seed: int = 7, traj_seed: int = 0, sensor: s
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    """Peak RSS of this process image: VmHWM (reset by exec). ``ru_maxrss`` is not used where
+    VmHWM exists: Linux carries it over from the parent across fork + exec, so a child of a
+    large process would report the parent's size."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # pragma: no cover
 
 
 def _rss_mb() -> float:

@@ -481,13 +481,14 @@ def _cast_tilted_sources(pairs: list, odo: Any, seqs: dict[str, SynthSequence], 
     from umereg.sim.world import cached_world
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    for k, p in enumerate(sorted(pairs, key=lambda q: q.sequence)):  # one world at a time
+    for p in sorted(pairs, key=lambda q: q.sequence):  # one world at a time
         sq = seqs[p.sequence]
         T_ws = odo.poses(p.sequence)[p.source_frame] @ sim.mount_tilt_T(p.metadata["tilt_roll_deg"],
                                                                           p.metadata["tilt_pitch_deg"])
         rng = np.random.default_rng([int(sq.seed), int(sq.world_seed), int(p.source_frame), int(p.target_frame), 0x7117])
         pts = sim.scan(cached_world(int(sq.world_seed)), T_ws, sensors.get(sq.sensor, sq.sensor), rng)
-        path = out_dir / f"{p.sequence}_{p.source_frame:06d}_{p.target_frame:06d}{'r' if p.source_transform is not None else ''}.bin"
+        rot = "r" if p.source_transform is not None else ""
+        path = out_dir / f"{p.sequence}_{p.source_frame:06d}_{p.target_frame:06d}{rot}.bin"
         pts.astype("<f4").tofile(path)
         p.source_file = path
         p.metadata["n_points_source"] = int(len(pts))
