@@ -4,6 +4,7 @@
     .venv/bin/python scripts/bench_scaling.py [--sizes 30000 100000 ...] [--repeat 3]
         [--json runs/scaling.json] [--png docs/img/timings_vs_points.png] [--plot-only]
         [--omp-wait-policy passive]
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_scaling.py --scan-to-map 3 --json runs/scan_to_map.json
 
 Maps are simulated HDL-64 sweeps merged along a trajectory (plus the real six-scan KITTI
 map when ../shared/data/kitti is there), shuffled, at UTM offsets; each size runs in a
@@ -14,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from umereg.benchmarks.scaling import DEFAULT_SIZES, plot_scaling, run_scaling
+from umereg.benchmarks.scaling import DEFAULT_SIZES, plot_scaling, run_scaling, time_scan_to_map
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,7 +30,15 @@ def main():
     ap.add_argument("--png", type=Path, default=ROOT / "docs/img/timings_vs_points.png")
     ap.add_argument("--omp-wait-policy", default=None, help="OMP_WAIT_POLICY for the measured processes (e.g. passive)")
     ap.add_argument("--plot-only", action="store_true", help="redraw the plot from --json")
+    ap.add_argument("--scan-to-map", type=int, default=0, metavar="RUNS",
+                    help="instead: register KITTI 00 frame 15 against the six-scan map RUNS times (per stage)")
     args = ap.parse_args()
+    if args.scan_to_map:
+        recs = time_scan_to_map(args.kitti, runs=args.scan_to_map)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(recs, indent=1))
+        return
     if args.plot_only:
         result = json.loads(args.json.read_text())
     else:

@@ -79,3 +79,27 @@ def test_kdtree_knn():
     assert (i[:, 0] == np.arange(10)).all() and np.allclose(d[:, 0], 0)
     brute = np.sort(np.linalg.norm(p[:10, None] - p[None], axis=2), axis=1)[:, :3]
     np.testing.assert_allclose(d, brute, atol=1e-9)
+
+
+def _voxel_downsample_reference(points, voxel_size, seed=None):
+    # the np.unique formulation voxel_downsample replaced (same keys, first point per voxel)
+    n = len(points)
+    order = np.arange(n) if seed is None else np.random.default_rng(seed).permutation(n)
+    keys = np.floor(np.asarray(points, dtype=np.float64)[order] / voxel_size).astype(np.int64)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    _, first = np.unique((keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2], return_index=True)
+    return order[first]
+
+
+def test_voxel_downsample_hash_pass_matches_the_sort_formulation():
+    rng = np.random.default_rng(7)
+    clouds = [rng.normal(size=(200_000, 3)) * 20.0,  # ~all points distinct voxels at 0.05: the hash grows
+              rng.uniform(-5, 5, (50_000, 3)).astype(np.float32) + np.float32(1000.0),
+              rng.normal(size=(30_000, 3)) + [4.5e5, 5.5e6, 100.0]]
+    for p in clouds:
+        for vs in (0.05, 0.3, 2.0):
+            for seed in (None, 11):
+                out, idx = voxel_downsample(p, vs, seed=seed)
+                np.testing.assert_array_equal(idx, _voxel_downsample_reference(p, vs, seed))
+                np.testing.assert_array_equal(out, p[idx])

@@ -40,7 +40,7 @@ import numpy as np
 import pytest
 
 CASES = 200  # per format class, default suite
-SLOW_CASES = 3000  # per format class, -m slow
+SLOW_CASES = 5000  # per format class, -m slow
 CASE_TIMEOUT = 20.0  # seconds per read (a legitimate read of these files takes milliseconds)
 ALLOC_MARGIN = 256 << 20  # a worker may allocate this much above its start-up address space
 
@@ -376,7 +376,12 @@ def _text_seeds(rng: np.random.Generator, suffix: str) -> list[Seed]:
         head = "// x y z intensity\n"
         body = "".join(" ".join(f"{v:.6g}" for v in row) + "\n" for row in table)
     data = (head + body).encode()
-    return [Seed(f"text{suffix}", data, len(head), {"n": n})]
+    seeds = [Seed(f"text{suffix}", data, len(head), {"n": n})]
+    # a second dialect: BOM, CRLF line ends, ';' separators, a header of names
+    head2 = "\ufeffx;y;z;intensity\r\n"
+    body2 = "".join(";".join(f"{v:.6g}" for v in row) + "\r\n" for row in table)
+    seeds.append(Seed(f"text{suffix}_crlf", (head2 + body2).encode("utf-8"), len(head2.encode("utf-8")), {"n": n}))
+    return seeds
 
 
 def _raw_seeds(rng: np.random.Generator, ncols: int) -> list[Seed]:
@@ -730,15 +735,18 @@ def _npy_header_edit(rng, seed: Seed) -> tuple[bytes, str]:
     raw = new.encode("latin1")
     raw = raw + b" " * ((-(10 + len(raw) + 1)) % 64) + b"\n"
     version = data[6:8]
+    if rng.random() < 0.1:  # another format version: the length field becomes 32-bit
+        version = bytes([int(rng.choice([2, 3, 0, 9])), 0])
+        what += f", version -> {version[0]}.0"
     if rng.random() < 0.1:  # header length field itself wrong
         hl = int(rng.choice([0, 1, len(raw) - 1, len(raw) + 1, 65535]))
         what += f", header length -> {hl}"
     else:
         hl = len(raw)
-    if version[0] == 1:
+    if rng.random() < 0.5 or version[0] == 1:  # keep the 16-bit length field (as a flipped version byte would)
         out = data[:6] + version + struct.pack("<H", hl) + raw + body
-    else:  # pragma: no cover - numpy writes version 1 for these small headers
-        out = data[:6] + version + struct.pack("<I", hl) + raw + body
+    else:
+        out = data[:6] + version + struct.pack("<I", hl + 2) + raw + body
     return out, what
 
 
@@ -824,10 +832,21 @@ def _las_vlr_edit(rng, seed: Seed) -> tuple[bytes, str]:
     hsize = struct.unpack_from("<H", data, 94)[0]
     if struct.unpack_from("<I", data, 100)[0] == 0 or hsize + 54 > len(data):
         return _flip(rng, seed)
-    if rng.random() < 0.5:
+    r = rng.random()
+    if r < 0.35:
         v = int(rng.choice([0, 1, 54, 1000, 2**16 - 1]))
         struct.pack_into("<H", data, hsize + 20, v)
         return bytes(data), f"first VLR length -> {v}"
+    if r < 0.7 and data[hsize + 2 : hsize + 16] == b"laszip encoded":  # the LAZ item list / chunk size
+        body = hsize + 54
+        field_at = int(rng.choice([12, 32, 34, 36, 38, 40, 42, 44]))
+        v = int(rng.choice([0, 1, 2, 3, 6, 8, 10, 11, 12, 13, 14, 20, 29, 30, 36, 255, 50000, 65535]))
+        if field_at == 12:
+            v = int(rng.choice([0, 1, 48, 50000, 10**6, 10**8, 2**32 - 1]))
+            struct.pack_into("<I", data, body + 12, v)
+            return bytes(data), f"laszip chunk size -> {v}"
+        struct.pack_into("<H", data, body + field_at, v)
+        return bytes(data), f"laszip VLR u16 at {field_at} -> {v}"
     k = int(rng.integers(1, 8))
     for i in rng.integers(hsize + 54, min(len(data), hsize + 54 + 40), k):
         data[i] = int(rng.integers(0, 256))
@@ -1018,6 +1037,331 @@ def test_cli_rejects_fuzzed_files_with_one_error_line(tmp_path, read_worker):
         assert code != 0 and exc in ("SystemExit", "Exit"), (path.name, what, code, output)
         assert len(lines) == 1 and lines[0].startswith("error:") and path.name in lines[0], (path.name, what, output)
         assert "Traceback" not in output
+
+
+# ========================================================= 2. degenerate scenes
+
+DEGEN_KW = {"n_keypoints": 1000, "coloring.kind": "geometric", "selection.n_points": 3000}
+
+
+def _plane(rng, n=20_000):
+    return np.column_stack([rng.uniform(-20, 20, (n, 2)), rng.normal(0, 0.01, n)])
+
+
+def _corridor(rng, n=20_000):  # two parallel walls 4 m apart, 50 m long
+    x = np.where(rng.random(n) < 0.5, -2.0, 2.0) + rng.normal(0, 0.01, n)
+    return np.column_stack([x, rng.uniform(-25, 25, n), rng.uniform(0, 3, n)])
+
+
+def _one_beam(rng, n=2000):  # one ring of a spinning LiDAR on flat ground: a circle
+    th = np.sort(rng.uniform(0, 2 * np.pi, n))
+    return np.column_stack([10 * np.cos(th), 10 * np.sin(th), np.full(n, -1.7)])
+
+
+DEGENERATE: dict[str, tuple[Callable[[np.random.Generator], np.ndarray], str | None]] = {
+    # name: (cloud maker, regex the error must match, or None: a clear error or a result)
+    "plane": (_plane, None),
+    "corridor": (_corridor, None),
+    "handful": (lambda r: r.uniform(-20, 20, (40, 3)), "at least"),
+    "duplicated_5_points": (lambda r: np.tile(np.random.default_rng(3).uniform(-10, 10, (5, 3)), (10_000, 1)),
+                            "at least"),
+    "one_point_repeated": (lambda r: np.tile([[3.0, -2.0, 1.0]], (10_000, 1)), "spans less"),
+    "one_beam": (_one_beam, None),
+    "collinear": (lambda r: np.outer(r.uniform(0, 50, 5000), [1.0, 0.5, 0.1]) + 5.0, "line"),
+    "collinear_noisy": (lambda r: np.outer(r.uniform(0, 50, 5000), [1.0, 0.5, 0.1]) + r.normal(0, 1e-3, (5000, 3)),
+                        "line"),
+    "two_blobs": (lambda r: np.concatenate([r.normal(0, 0.01, (3000, 3)), r.normal(30, 0.01, (3000, 3))]), None),
+    "sparse_10km": (lambda r: r.uniform(-5000, 5000, (300, 3)), None),
+    "mostly_nan": (lambda r: np.where(r.random((20_000, 1)) < 0.999, np.nan, 1.0) * _corridor(r), None),
+}  # fmt: skip
+
+
+def assert_rigid(T: np.ndarray, what: str = "transform") -> None:
+    T = np.asarray(T)
+    assert T.shape == (4, 4) and T.dtype == np.float64, (what, T.shape, T.dtype)
+    assert np.isfinite(T).all(), f"{what} has NaN/Inf: {T}"
+    np.testing.assert_array_equal(T[3], [0.0, 0.0, 0.0, 1.0])
+    R = T[:3, :3]
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-9 and abs(np.linalg.det(R) - 1.0) < 1e-9, f"{what} not rigid: {R}"
+
+
+def register_or_clear_error(source, target, **kw):
+    """(result, None) or (None, InputError); any other exception fails the test."""
+    import umereg
+    from umereg.errors import InputError
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            result = umereg.register(source, target, **kw)
+        except InputError as exc:
+            msg = str(exc)
+            assert msg and "\n" not in msg and len(msg) < 500, msg
+            return None, exc
+    assert_rigid(result.T_target_source, "T_target_source")
+    assert_rigid(result.T_target_source_coarse, "T_target_source_coarse")
+    assert 0.0 <= result.confidence <= 1.0 and np.isfinite(result.score)
+    return result, None
+
+
+@pytest.mark.parametrize("name", DEGENERATE)
+def test_degenerate_scene(name):
+    make, must_fail = DEGENERATE[name]
+    a, b = make(np.random.default_rng(1)), make(np.random.default_rng(2))
+    result, error = register_or_clear_error(a, b, **DEGEN_KW)
+    if must_fail is not None:
+        assert error is not None, f"{name}: expected a clear error, got a transform"
+        assert __import__("re").search(must_fail, str(error)), str(error)
+
+
+@pytest.mark.parametrize("name", ["corridor", "one_beam"])
+def test_degenerate_scene_learned_coloring(name):
+    """The same with the default (learned) coloring of the outdoor preset."""
+    make, _ = DEGENERATE[name]
+    register_or_clear_error(make(np.random.default_rng(1)), make(np.random.default_rng(2)), n_keypoints=1000)
+
+
+def test_degenerate_target_is_named():
+    from umereg.errors import DegenerateInputError
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from scenes import sample_scene
+
+    good = sample_scene(np.random.default_rng(0), 20_000)
+    _, error = register_or_clear_error(good, DEGENERATE["collinear"][0](np.random.default_rng(1)), **DEGEN_KW)
+    assert isinstance(error, DegenerateInputError) and "target" in str(error), error
+
+
+# ====================================================== 3. scale and UTM offsets
+
+_SCALE_SCRIPT = r"""
+import json, resource, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from scenes import sample_scene
+n, mode = int(sys.argv[2]), sys.argv[3]
+rng = np.random.default_rng(0)
+from umereg.geometry import invert_T, make_T, rotation_z, transform_points
+T = make_T(rotation_z(120.0), [3.0, -2.0, 0.1])
+src = transform_points(invert_T(T), sample_scene(rng, n))
+tgt = sample_scene(rng, n) if mode == "register" else None
+import umereg
+from umereg.config import preset
+from umereg.pipeline import Registrar
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+t0, c0 = time.perf_counter(), time.process_time()
+if mode == "register":
+    r = umereg.register(src, tgt)
+    out = {"T": r.T_target_source.tolist(), "T_gt": T.tolist(), "confidence": r.confidence}
+else:
+    p = Registrar(preset("outdoor")).prepare(src)
+    out = {"n_sem": len(p.points), "n_keypoints": len(p.keypoints)}
+out.update(wall=time.perf_counter() - t0, cpu=time.process_time() - c0, base=base,
+           peak=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+print(json.dumps(out))
+"""
+
+GiB = 1 << 30
+PREPARE_2M_BOUND = 1.25 * GiB  # measured 0.75 GiB peak (0.13 GiB of it the input and imports)
+REGISTER_2M_BOUND = 1.5 * GiB  # measured 0.99 GiB peak (0.32 GiB of it the two inputs and imports)
+
+
+def _run_scale(n: int, mode: str) -> dict:
+    env = _worker_env()
+    env.pop("NUMBA_NUM_THREADS", None)
+    env.pop("OMP_NUM_THREADS", None)
+    r = subprocess.run([sys.executable, "-c", _SCALE_SCRIPT, str(Path(__file__).parent), str(n), mode],
+                       capture_output=True, text=True, timeout=900, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_two_million_points_prepare_within_memory_bound():
+    out = _run_scale(2_000_000, "prepare")
+    assert out["peak"] < PREPARE_2M_BOUND, f"peak RSS {out['peak'] / GiB:.2f} GiB (base {out['base'] / GiB:.2f})"
+    assert out["n_sem"] > 10_000 and out["n_keypoints"] > 100
+
+
+@pytest.mark.slow
+def test_two_million_point_pair_registers_within_memory_bound():
+    from umereg.metrics import registration_errors
+
+    out = _run_scale(2_000_000, "register")
+    assert out["peak"] < REGISTER_2M_BOUND, f"peak RSS {out['peak'] / GiB:.2f} GiB (base {out['base'] / GiB:.2f})"
+    assert_rigid(np.array(out["T"]))
+    rre, rte = registration_errors(np.array(out["T"]), np.array(out["T_gt"]))
+    assert rre < 1.5 and rte < 0.6, (rre, rte)
+
+
+@pytest.fixture(scope="module")
+def lidar_pair():
+    """A simulated HDL-32 pair (~31 k points each), 6 m and 120 deg apart."""
+    from umereg.sim import simulate_pair
+
+    src, tgt, T = simulate_pair(0, "hdl32", 6.0, 120.0, 3)
+    return src[:, :3].astype(np.float64), tgt[:, :3].astype(np.float64), T
+
+
+# One SEM method for both runs: ``auto`` takes the range image only for a scan in its own
+# sensor frame, so a scan moved 10^6 m is equalised by MLS (tested below for accuracy).
+UTM_KW = {"n_keypoints": 1000, "sem.method": "mls", "n_threads": 2}
+
+
+@pytest.fixture(scope="module")
+def utm_base(lidar_pair):
+    import umereg
+
+    src, tgt, _ = lidar_pair
+    return umereg.register(src, tgt, **UTM_KW)
+
+
+def _offset_difference(base, far, o: np.ndarray) -> tuple[float, float, float, float]:
+    """(rotation, translation) differences of the refined and the coarse transforms of the
+    offset run, moved back to the centred frame, from the centred run."""
+    from umereg.geometry import translation_T
+
+    out = []
+    for a, b in ((base.T_target_source, far.T_target_source),
+                 (base.T_target_source_coarse, far.T_target_source_coarse)):  # fmt: skip
+        back = translation_T(-o) @ b @ translation_T(o)
+        out += [float(np.abs(back[:3, :3] - a[:3, :3]).max()), float(np.abs(back[:3, 3] - a[:3, 3]).max())]
+    return tuple(out)  # type: ignore[return-value]
+
+
+def test_grid_aligned_utm_offset_gives_the_same_transform(lidar_pair, utm_base):
+    """An offset of whole voxels (600 km, 4200 km, 300 m: multiples of every voxel size)
+    changes nothing: no float32 and no precision loss anywhere on the way."""
+    import umereg
+
+    src, tgt, _ = lidar_pair
+    o = np.array([600_000.0, -4_200_000.0, 300.0])
+    far = umereg.register(src + o, tgt + o, **UTM_KW)
+    dR, dt, dRc, dtc = _offset_difference(utm_base, far, o)
+    assert dR < 1e-6 and dt < 1e-3 and dRc < 1e-6 and dtc < 1e-3, (dR, dt, dRc, dtc)
+
+
+def test_utm_offset_gives_the_same_transform(lidar_pair, utm_base):
+    """10^6 m added to both clouds. The answer must stay right; the exact-equality target
+    (1e-6 in rotation, 1e-3 m in translation) is not met yet: the SEM voxel grid is anchored
+    at the coordinate origin (``floor(p / rho)``), so 10^6 m (not a multiple of rho = 0.3 m)
+    shifts the grid by 0.1 m and the SEM samples differ; the coarse winner and the ICP
+    optimum move with them (docs/reliability.md)."""
+    import umereg
+    from umereg.metrics import registration_errors
+
+    src, tgt, T_gt = lidar_pair
+    o = np.array([1.0e6, 1.0e6, 0.0])
+    far = umereg.register(src + o, tgt + o, **UTM_KW)
+    assert_rigid(far.T_target_source)
+    dR, dt, dRc, dtc = _offset_difference(utm_base, far, o)
+    from umereg.geometry import translation_T
+
+    back = translation_T(-o) @ far.T_target_source @ translation_T(o)
+    for T in (utm_base.T_target_source, back):
+        rre, rte = registration_errors(T, T_gt)
+        assert rre < 1.0 and rte < 0.3, (rre, rte)
+    assert dR < 0.01 and dt < 0.1, (dR, dt)  # the same answer to ICP precision
+    # the realistic case: a scan exported in UTM, default SEM (``auto`` -> MLS, not the range image)
+    auto = umereg.register(src + o, tgt + o, n_keypoints=1000)
+    rre, rte = registration_errors(translation_T(-o) @ auto.T_target_source @ translation_T(o), T_gt)
+    assert rre < 1.0 and rte < 0.3, (rre, rte)
+    if not (dR < 1e-6 and dt < 1e-3):
+        pytest.xfail(f"10^6 m offset: rotation differs by {dR:.1e}, translation by {dt * 1e3:.1f} mm "
+                     f"(coarse {dRc:.1e}, {dtc:.2f} m): SEM grid anchored at the origin")  # fmt: skip
+
+
+# ============================================================== 4. determinism
+
+DET_KW = {"n_keypoints": 1000}  # the outdoor preset as shipped: auto SEM (range image), learned coloring
+
+
+def _stage_difference(cfg_a, cfg_b, cloud) -> str:
+    """The first per-cloud stage whose output differs between two configs (for messages)."""
+    from umereg.pipeline import Registrar
+
+    a, b = Registrar(cfg_a).prepare(cloud), Registrar(cfg_b).prepare(cloud)
+    for stage, x, y in (("sem", a.points, b.points), ("coloring", a.features, b.features),
+                        ("keypoints", a.keypoints, b.keypoints), ("descriptors", a.descriptors, b.descriptors),
+                        ("projections", a.projections, b.projections)):  # fmt: skip
+        if x.shape != y.shape or not np.array_equal(x, y):
+            return f"{stage} differs (shapes {x.shape} / {y.shape})"
+    return "every per-cloud stage is identical: the difference is in matching/estimation/selection/ICP"
+
+
+def _assert_same(a, b, what: str, explain: Callable[[], str] | None = None) -> None:
+    same_coarse = np.array_equal(a.T_target_source_coarse, b.T_target_source_coarse)
+    close = np.abs(a.T_target_source - b.T_target_source).max() <= 1e-9
+    if not (same_coarse and close):
+        detail = explain() if explain is not None else ""
+        pytest.fail(f"{what}: coarse equal {same_coarse}, refined max diff "
+                    f"{np.abs(a.T_target_source - b.T_target_source).max():.2e}; {detail}")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def det_results(lidar_pair):
+    import umereg
+
+    src, tgt, _ = lidar_pair
+    return {n: umereg.register(src, tgt, n_threads=n, **DET_KW) for n in (1, 2)}
+
+
+def test_same_result_at_one_and_two_threads(lidar_pair, det_results):
+    from umereg.config import preset
+
+    src = lidar_pair[0]
+    cfg = preset("outdoor").with_overrides(**DET_KW)
+    _assert_same(det_results[1], det_results[2], "n_threads 1 vs 2",
+                 lambda: _stage_difference(cfg.with_overrides(n_threads=1), cfg.with_overrides(n_threads=2), src))
+
+
+def test_one_registrar_from_several_threads(lidar_pair, det_results):
+    from umereg.config import preset
+    from umereg.pipeline import Registrar
+
+    src, tgt, _ = lidar_pair
+    reg = Registrar(preset("outdoor").with_overrides(n_threads=2, **DET_KW))
+    results: list = [None] * 3
+    errors: list = []
+
+    def work(i):
+        try:
+            results[i] = reg.register(src, tgt)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(results))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=600)
+    assert not errors, errors
+    for i, r in enumerate(results):
+        _assert_same(det_results[2], r, f"Registrar.register in thread {i} of 3")
+
+
+def test_umereg_register_from_threads_with_different_thread_counts(lidar_pair, det_results):
+    """Two concurrent calls, one with n_threads=1 and one with 2 (each sets the global
+    numba / torch thread counts while it runs): each must give its sequential answer."""
+    import umereg
+
+    src, tgt, _ = lidar_pair
+    results: dict = {}
+    errors: list = []
+
+    def work(n):
+        try:
+            results[n] = umereg.register(src, tgt, n_threads=n, **DET_KW)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(n,)) for n in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=600)
+    assert not errors, errors
+    for n in (1, 2):
+        _assert_same(det_results[n], results[n], f"umereg.register(n_threads={n}) beside another call")
 
 
 # ================================================================== main: figures

@@ -615,9 +615,27 @@ def _check_magic(path: Path, magic: bytes, what: str) -> None:
         raise _err(path, f"not a valid {what} file (missing the {what} signature)")
 
 
-def _npy_header(fh) -> tuple[tuple[int, ...], np.dtype]:
-    """(shape, dtype) from the header of a .npy stream positioned at its start; leaves
-    the stream at the first data byte. Raises ValueError / EOFError for a bad header."""
+_NPY_MAX_HEADER = 10_000  # numpy's own max_header_size
+
+
+def _npy_header(fh, total: int) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the header of a .npy stream of ``total`` bytes positioned at its
+    start; leaves the stream at the first data byte. Raises ValueError / EOFError for a bad
+    header. The header length is checked first: numpy reads that many bytes before it
+    validates them (a flipped version byte makes it a 32-bit length)."""
+    start = fh.read(12)
+    if len(start) < 10 or start[:6] != b"\x93NUMPY":
+        raise ValueError("no .npy signature")
+    if start[6] == 1:
+        hstart, (hlen,) = 10, struct.unpack_from("<H", start, 8)
+    elif start[6] in (2, 3) and len(start) == 12:
+        hstart, (hlen,) = 12, struct.unpack_from("<I", start, 8)
+    else:
+        raise ValueError(f"unsupported .npy format version {start[6]}.{start[7]}")
+    if hlen > _NPY_MAX_HEADER or hstart + hlen > total:
+        raise ValueError(f"header length {hlen} bytes: more than {_NPY_MAX_HEADER} or past the end of the "
+                         f"{total}-byte data")  # fmt: skip
+    fh.seek(0)
     fmt = np.lib.format
     version = fmt.read_magic(fh)
     if version == (1, 0):
@@ -634,6 +652,11 @@ def _npy_header(fh) -> tuple[tuple[int, ...], np.dtype]:
     return tuple(int(d) for d in shape), dtype
 
 
+def _dtype_text(dtype: np.dtype) -> str:
+    text = str(dtype.descr) if dtype.names else dtype.str
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _check_npy_data(path: Path, shape: tuple[int, ...], dtype: np.dtype, avail: int, what: str) -> None:
     """Reject a .npy header whose array cannot fit in the bytes that follow it (checked
     before numpy allocates it) or that holds pickled objects."""
@@ -646,7 +669,7 @@ def _check_npy_data(path: Path, shape: tuple[int, ...], dtype: np.dtype, avail: 
     if nbytes > avail:
         raise _err(
             path,
-            f"truncated or corrupt {what}: header says shape {shape} of {dtype.str} ({nbytes} bytes), "
+            f"truncated or corrupt {what}: header says shape {shape} of {_dtype_text(dtype)} ({nbytes} bytes), "
             f"{avail} bytes of data follow",
         )
 
@@ -659,7 +682,7 @@ def _read_npy(path: Path):
     _check_magic(path, b"\x93NUMPY", ".npy")
     try:
         with open(path, "rb") as fh:
-            shape, dtype = _npy_header(fh)
+            shape, dtype = _npy_header(fh, path.stat().st_size)
             avail = path.stat().st_size - fh.tell()
     except (ValueError, EOFError, SyntaxError, TypeError) as exc:
         raise _err(path, f"not a valid .npy file ({_one_line(exc)})") from exc
@@ -693,7 +716,7 @@ def _npz_member_header(path: Path, zf, info, archive_size: int):
         if fh.read(6) != b"\x93NUMPY":
             return None
     with zf.open(info) as fh:
-        shape, dtype = _npy_header(fh)
+        shape, dtype = _npy_header(fh, info.file_size)
         offset = fh.tell()
     _check_npy_data(path, shape, dtype, info.file_size - offset, f".npz member {info.filename!r}")
     return shape, dtype
@@ -935,6 +958,9 @@ def _check_las_header(path: Path, size: int) -> None:
         _check_laz_chunks(path, fh, laszip_vlr, chunks, point_offset + 8, record_length)
 
 
+# LASzip item types of a fixed size: POINT10 GPSTIME11 RGB12 WAVEPACKET13 POINT14 RGB14 RGBNIR14
+# WAVEPACKET14 (BYTE 0 and BYTE14 14 are extra bytes, of the declared size)
+_LAZ_ITEM_SIZES = {6: 20, 7: 8, 8: 6, 9: 29, 10: 30, 11: 6, 12: 8, 13: 29}
 # LASzip v3 ("layered") items: number of layers whose byte counts open each chunk
 _LAZ_LAYERS = {10: lambda size: 9, 11: lambda size: 1, 12: lambda size: 2, 13: lambda size: 1, 14: lambda size: size}
 
@@ -950,6 +976,15 @@ def _check_laz_chunks(path: Path, fh, laszip_vlr: bytes, chunks, start: int, rec
     if len(laszip_vlr) < 34 + 6 * n_items:
         raise _err(path, f"corrupt LAZ: 'laszip encoded' VLR lists {n_items} items in {len(laszip_vlr)} bytes")
     items = [struct.unpack_from("<HHH", laszip_vlr, 34 + 6 * i) for i in range(n_items)]
+    for kind, size, _ in items:  # the decoder uses each item's own size, not the declared one
+        natural = _LAZ_ITEM_SIZES.get(kind, size)
+        if kind not in _LAZ_ITEM_SIZES and kind not in (0, 14):
+            raise _err(path, f"corrupt LAZ: unknown item type {kind} in the 'laszip encoded' VLR")
+        if size != natural or size == 0:
+            raise _err(path, f"corrupt LAZ: item type {kind} declared {size} bytes, it has {natural}")
+    if sum(size for _, size, _ in items) != record_length:
+        raise _err(path, f"corrupt LAZ: items of {sum(size for _, size, _ in items)} bytes for "
+                         f"{record_length}-byte points")  # fmt: skip
     item_size = max(sum(size for _, size, _ in items), record_length, 1)
     layered = any(kind in _LAZ_LAYERS for kind, _, _ in items)
     n_layers = sum(_LAZ_LAYERS[kind](size) for kind, size, _ in items if kind in _LAZ_LAYERS)

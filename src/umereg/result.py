@@ -37,7 +37,16 @@ class RegistrationResult:
         Share of (voxelised) source points with a target point within
         ``refinement.max_correspondence`` after the final transform.
     info:
-        Extra diagnostics (counts of points per stage, coloring used, ...).
+        Extra diagnostics (counts of points per stage, coloring used, ...);
+        ``info["signals"]`` holds the evidence ``p_correct`` is computed from.
+    p_correct:
+        Calibrated probability that the transform is right at normal precision
+        (RRE <= 1.5 deg and RTE <= 0.6 m), from ``umereg.trust`` (docs/confidence.md);
+        NaN when the preset ships no trust coefficients.
+    verdict:
+        ``"ok"`` (p_correct >= the model's ``ok`` threshold: accept), ``"uncertain"``
+        (check it), ``"fail"`` (p_correct < the ``fail`` threshold: treat as no answer), or
+        ``"unknown"`` (no p_correct).
     diagnostics:
         Only with ``register(..., diagnostics=True)``: every hypothesis (local frames),
         its scores and match, and the prepared clouds. Not part of ``to_dict``.
@@ -51,6 +60,8 @@ class RegistrationResult:
     timings: dict[str, float] = field(default_factory=dict)
     fitness: float = float("nan")
     info: dict[str, Any] = field(default_factory=dict)
+    p_correct: float = float("nan")
+    verdict: str = "unknown"
     diagnostics: dict[str, Any] | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -61,7 +72,15 @@ class RegistrationResult:
             "score": float(self.score),
             "confidence": float(self.confidence),
             "fitness": float(self.fitness),
+            "p_correct": _json_float(self.p_correct),
+            "verdict": str(self.verdict),
             "n_hypotheses": int(self.n_hypotheses),
             "timings": {k: float(v) for k, v in self.timings.items()},
             "info": self.info,
         }
+
+
+def _json_float(v: float) -> float | None:
+    """A float for JSON: NaN becomes null (strict JSON has no NaN)."""
+    v = float(v)
+    return v if v == v else None

@@ -13,6 +13,7 @@ order left) and moved by a UTM-size offset, so ``sem.method=auto`` takes the uno
   write the map as ``.npy`` (float64), then time ``io`` (``umereg.inputs.as_points`` of the
   file), the pipeline's raw-cloud check, and the SEM, wall and CPU (``time.process_time``),
   with the load average; results to JSON, ``plot_scaling`` draws seconds vs points.
+* ``time_scan_to_map`` — a KITTI scan registered against the six-scan map, per stage.
 
 ``scripts/bench_scaling.py`` is the command-line wrapper. Nothing in the stages imports this.
 """
@@ -122,6 +123,16 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # pragma: no cover
 
 
+def _reset_peak_rss() -> bool:
+    """Reset VmHWM to the current RSS (Linux >= 4.0: ``5`` to /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:  # pragma: no cover - not Linux / not allowed
+        return False
+
+
 def _rss_mb() -> float:
     try:
         with open("/proc/self/statm") as f:
@@ -158,9 +169,14 @@ def measure_prep(path: str | Path, preset: str = "outdoor", repeat: int = 1, sem
         pts = as_points(str(path))
         t1, c1 = time.perf_counter(), time.process_time()
         check_geometry(pts, "target", cfg.voxel_size)
+        io_peak = _peak_rss_mb()
+        rss_sem0 = _rss_mb()
+        reset = _reset_peak_rss()
         t2, c2 = time.perf_counter(), time.process_time()
         sem = equalize(pts, cfg)
         t3, c3 = time.perf_counter(), time.process_time()
+        rec["sem_extra_mb"] = _peak_rss_mb() - rss_sem0 if reset else float("nan")
+        rec["io_peak_mb"] = io_peak
         rec.update(io_wall=t1 - t0, io_cpu=c1 - c0, check_wall=t2 - t1, check_cpu=c2 - c1,
                    sem_wall=t3 - t2, sem_cpu=c3 - c2, prep_wall=t3 - t0, prep_cpu=c3 - c0,
                    n_points=len(pts), n_sem=len(sem))
@@ -168,7 +184,7 @@ def measure_prep(path: str | Path, preset: str = "outdoor", repeat: int = 1, sem
             best = rec
         del pts, sem
     assert best is not None
-    peak = _peak_rss_mb()
+    peak = max(_peak_rss_mb(), max(best.get("io_peak_mb", 0.0), 0.0))
     best["method"] = resolve_method(as_points(str(path)), cfg)[0]  # untimed, after the peak was read
     best.update(rss_before_mb=rss_before, peak_rss_mb=peak, loadavg=os.getloadavg(),
                 numba_threads=_numba_threads(), repeat=repeat)
@@ -233,6 +249,33 @@ def run_scaling(sizes: Sequence[int] = DEFAULT_SIZES, *, out_json: str | Path | 
     return result
 
 
+def time_scan_to_map(kitti_root: str | Path, frame: int = 15, runs: int = 3, preset: str = "outdoor",
+                     log=print) -> list[dict[str, Any]]:
+    """``umereg.register(scan, map)`` of KITTI 00 ``frame`` (sensor frame) against the
+    six-scan KITTI map (``kitti_map``), ``runs`` times in this process (the first one warms
+    up): per run wall / CPU per stage, RRE / RTE against the poses, confidence."""
+    import umereg
+    from umereg.datasets.kitti import KittiOdometry
+    ds = KittiOdometry(kitti_root)
+    m = kitti_map(kitti_root)
+    scan = np.fromfile(ds.scan_path("00", frame), np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+    T_gt = ds.poses("00")[frame].copy()
+    T_gt[:3, 3] += np.asarray(UTM_OFFSET)
+    out = []
+    for run in range(runs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        r = umereg.register(scan, m, preset=preset)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        E = np.linalg.inv(T_gt) @ r.T_target_source
+        rre = float(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        rec = {"run": run, "wall": wall, "cpu": cpu, "rre_deg": rre, "rte_m": float(np.linalg.norm(E[:3, 3])),
+               "confidence": float(r.confidence), "timings": dict(r.timings), "cpu_times": dict(r.info.get("cpu_times", {})),
+               "n_raw": r.info.get("n_raw"), "n_sem": r.info.get("n_sem"), "loadavg": os.getloadavg()}
+        log(json.dumps(rec))
+        out.append(rec)
+    return out
+
+
 def plot_scaling(result: dict[str, Any], out_png: str | Path) -> Path:
     """Log-log seconds (wall and CPU, SEM and io-to-SEM) and peak RSS vs points."""
     import matplotlib
@@ -265,7 +308,10 @@ def plot_scaling(result: dict[str, Any], out_png: str | Path) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     ax2.loglog(n, [r["peak_rss_mb"] - r["rss_before_mb"] for r in sim], "o-",
-               label="peak RSS − RSS before (the loaded cloud + the SEM)")
+               label="io → SEM: peak RSS − RSS before")
+    if all(np.isfinite(r.get("sem_extra_mb", np.nan)) for r in sim):
+        ax2.loglog(n, [max(r["sem_extra_mb"], 0.1) for r in sim], "s-",
+                   label="SEM alone: its peak − RSS before it")
     ax2.loglog(n, n * 24 / 2**20, ":", color="grey", label="the input itself (N×3 float64)")
     ax2.set_xlabel("points in the map")
     ax2.set_ylabel("MB")

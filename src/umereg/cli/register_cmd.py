@@ -1,4 +1,9 @@
-"""``umereg register SOURCE TARGET``: register two point-cloud files."""
+"""``umereg register SOURCE TARGET``: register two point-cloud files.
+
+Exit codes: 0 registered; 2 bad input (one ``error:`` line on stderr); 4 registered and
+printed, but ``p_correct`` is below ``--min-p`` (or unknown: the preset ships no trust
+coefficients) - the answer should not be used unchecked.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,8 @@ import typer
 
 from umereg.cli.app import PRESET_NAMES, app, fail, parse_overrides
 from umereg.errors import UmeregError
+
+EXIT_LOW_TRUST = 4  # registered, but p_correct < --min-p
 
 
 def _format_matrix(T: "np.ndarray") -> str:
@@ -31,8 +38,14 @@ def register_command(
     out_aligned: Optional[Path] = typer.Option(None, help="write the source, moved into the target frame, as PLY"),
     out_transform: Optional[Path] = typer.Option(None, help="write T_target_source (.json, or .txt KITTI 3x4)"),
     set_: Optional[list[str]] = typer.Option(None, "--set", help="override any config field, e.g. --set selection.sigma=1.0"),
+    min_p: Optional[float] = typer.Option(
+        None, "--min-p", min=0.0, max=1.0,
+        help="exit with code 4 (after printing the result) when p_correct, the probability that the answer is "
+             "right, is below this (or unknown)"),
 ) -> None:
-    """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame)."""
+    """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame).
+
+    Exit code 4: registered, but p_correct < --min-p (docs/confidence.md)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -59,6 +72,7 @@ def register_command(
                 result = umereg.register(
                     src, tgt, config=cfg, progress=lambda stage: status.update(f"registering: {stage}")
                 )
+        _assess(result, cfg)
         for w in caught:
             err.print(f"[yellow]warning:[/] {w.message}", highlight=False, soft_wrap=True)
         if out_aligned is not None:
@@ -74,6 +88,7 @@ def register_command(
 
     if as_json:
         sys.stdout.write(json.dumps({"source": str(source), "target": str(target), **result.to_dict()}) + "\n")
+        _check_min_p(result, min_p, err)
         return
     out = Console()
     out.print(f"[bold]T_target_source[/] ({source.name} -> {target.name}):")
@@ -82,14 +97,44 @@ def register_command(
     table.add_column("score")
     table.add_column("confidence")
     table.add_column("fitness")
+    table.add_column("p_correct")
+    table.add_column("verdict")
     table.add_column("hypotheses")
     table.add_column("time (s)")
     table.add_row(
         f"{result.score:.4g}", f"{result.confidence:.2f}", f"{result.fitness:.2f}",
+        "n/a" if result.p_correct != result.p_correct else f"{result.p_correct:.3f}", result.verdict,
         str(result.n_hypotheses), f"{result.timings.get('total', float('nan')):.2f}",
     )
     out.print(table)
     stages = ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items() if k not in ("total",))
     out.print(f"[dim]stages (s): {stages}[/]", highlight=False)
-    if result.confidence < 0.3:
+    if result.verdict == "fail":
+        out.print("[yellow]verdict fail: the evidence says this answer is most likely wrong[/]")
+    elif result.verdict == "uncertain":
+        out.print("[yellow]verdict uncertain: check this result before using it[/]")
+    elif result.verdict == "unknown" and result.confidence < 0.3:
         out.print("[yellow]low confidence: the best hypotheses disagree; the result may be wrong[/]")
+    _check_min_p(result, min_p, err)
+
+
+def _assess(result, cfg) -> None:
+    """Fill p_correct / verdict from the result's signals when the pipeline has not."""
+    if result.p_correct == result.p_correct or not result.info.get("signals"):
+        return
+    from umereg.trust import assess
+
+    result.p_correct, result.verdict = assess(result.info["signals"], result.info.get("passes", 1), cfg)
+
+
+def _check_min_p(result, min_p: Optional[float], err) -> None:
+    if min_p is None:
+        return
+    p = result.p_correct
+    if p != p:
+        err.print(f"[yellow]p_correct is unknown (no trust coefficients for this preset): below --min-p {min_p:g}[/]",
+                  highlight=False)
+        raise typer.Exit(EXIT_LOW_TRUST)
+    if p < min_p:
+        err.print(f"[yellow]p_correct {p:.3f} < --min-p {min_p:g}: exit code {EXIT_LOW_TRUST}[/]", highlight=False)
+        raise typer.Exit(EXIT_LOW_TRUST)

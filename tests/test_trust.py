@@ -1,0 +1,194 @@
+"""umereg.trust: p_correct from the pipeline's signals, its verdicts, the shipped
+coefficients, malformed files, and ``umereg register --min-p``."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from umereg.errors import InputError
+from umereg.trust import FEATURES, TrustModel, assess, features, load_model, model_path
+
+# signals of a typical right answer and of a typical wrong one (outdoor: d = 0.2 m)
+RIGHT = {"score": 1.2, "score_runner_up": 0.0, "score_margin": 1.0, "agreement": 1.0, "icp_move_deg": 0.3,
+         "icp_move_m": 0.2, "n_keypoints_min": 2900.0, "match_dpf_median": 0.8, "sem_points_ratio": 0.9,
+         "fitness@0.2": 0.6, "fitness@0.6": 0.85, "fitness@1": 0.9, "inlier_rmse": 0.11, "fitness_reverse": 0.6}
+WRONG = {"score": 0.4, "score_runner_up": 0.38, "score_margin": 0.05, "agreement": 0.1, "icp_move_deg": 6.0,
+         "icp_move_m": 2.5, "n_keypoints_min": 9500.0, "match_dpf_median": 0.9, "sem_points_ratio": 0.7,
+         "fitness@0.2": 0.2, "fitness@0.6": 0.4, "fitness@1": 0.5, "inlier_rmse": 0.14, "fitness_reverse": 0.2}
+
+
+@pytest.fixture(scope="module")
+def model():
+    m = load_model("outdoor")
+    assert m is not None, f"the shipped coefficients {model_path('outdoor')} are missing"
+    return m
+
+
+def test_shipped_json_loads_and_p_in_unit_interval(model):
+    obj = json.loads(model_path("outdoor").read_text())
+    assert obj["features"] == list(model.features)
+    for key in ("provenance", "thresholds", "mean", "scale", "coef"):
+        assert key in obj
+    assert 0.0 <= model.fail <= model.ok <= 1.0
+    for sig, passes in ((RIGHT, 1), (WRONG, 2), ({**RIGHT, "inlier_rmse": float("nan")}, 1)):
+        p, verdict = assess(sig, passes)
+        assert 0.0 <= p <= 1.0
+        assert verdict in ("ok", "uncertain", "fail")
+    assert assess(RIGHT, 1)[0] > assess(WRONG, 2)[0]
+
+
+def test_higher_fitness_gives_higher_p(model):
+    """Monotone in each fitness (the fit bounds the coefficients' signs)."""
+    ps = []
+    for f in np.linspace(0.05, 0.8, 12):
+        sig = {**WRONG, "fitness@0.2": f, "fitness@0.6": max(f, WRONG["fitness@0.6"]),
+               "fitness@1": max(f, WRONG["fitness@1"])}
+        ps.append(model.probability(sig, 1))
+    assert all(b >= a - 1e-12 for a, b in zip(ps, ps[1:])), ps
+    pr = [model.probability({**WRONG, "fitness_reverse": f}, 1) for f in np.linspace(0.05, 0.9, 10)]
+    assert all(b >= a - 1e-12 for a, b in zip(pr, pr[1:])), pr
+    pa = [model.probability({**WRONG, "agreement": a}, 1) for a in np.linspace(0.1, 1.0, 10)]
+    assert all(b >= a - 1e-12 for a, b in zip(pa, pa[1:])), pa
+    # a second pass never makes an answer more trustworthy
+    assert model.probability(RIGHT, 2) <= model.probability(RIGHT, 1)
+
+
+def test_verdict_thresholds(model):
+    assert model.verdict(model.ok) == "ok"
+    assert model.verdict(min(1.0, model.ok + 1e-6)) == "ok"
+    if model.ok > model.fail:
+        assert model.verdict((model.ok + model.fail) / 2) == "uncertain"
+    if model.fail > 0:
+        assert model.verdict(model.fail - 1e-6) == "fail"
+    assert model.verdict(float("nan")) == "unknown"
+    m = TrustModel.from_dict({**_valid(), "thresholds": {"ok": 0.9, "fail": 0.2}})
+    assert [m.verdict(p) for p in (0.95, 0.9, 0.5, 0.2, 0.19)] == ["ok", "ok", "uncertain", "uncertain", "fail"]
+
+
+def _valid() -> dict:
+    return json.loads(model_path("outdoor").read_text())
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda o: o.pop("coef"), "missing key 'coef'"),
+    (lambda o: o.update(coef=o["coef"][:-1]), "'coef' must be a list of"),
+    (lambda o: o.update(mean=["a"] * len(o["features"])), "'mean' must hold numbers"),
+    (lambda o: o.update(scale=[0.0] * len(o["features"])), "'scale' must be positive"),
+    (lambda o: o.update(features=["no_such_feature"] + o["features"][1:]), "unknown feature"),
+    (lambda o: o.update(thresholds={"ok": 0.2, "fail": 0.8}), "thresholds"),
+    (lambda o: o.update(thresholds={"ok": 0.9}), "thresholds"),
+    (lambda o: o.update(intercept="x"), "intercept"),
+])
+def test_malformed_coefficients_raise_clear_error(tmp_path, mutate, message):
+    obj = _valid()
+    mutate(obj)
+    path = tmp_path / "trust.json"
+    path.write_text(json.dumps(obj))
+    with pytest.raises(InputError, match="trust coefficients") as exc:
+        TrustModel.load(path)
+    assert message in str(exc.value)
+    with pytest.raises(InputError):
+        assess(RIGHT, 1, model=path)
+
+
+def test_not_json_and_missing_file(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(InputError, match="not valid JSON"):
+        TrustModel.load(bad)
+    with pytest.raises(InputError, match="do not exist"):
+        load_model(path=tmp_path / "none.json")
+
+
+def test_no_signals_or_no_model_is_unknown():
+    import umereg
+
+    p, v = assess({}, 1)
+    assert math.isnan(p) and v == "unknown"
+    p, v = assess(RIGHT, 1, umereg.preset("object"))  # ships no trust coefficients
+    assert math.isnan(p) and v == "unknown"
+
+
+def test_features_are_scale_free():
+    """The same geometry at 1/12 scale (indoor lengths) gives the same features."""
+    import umereg
+
+    cfg = umereg.preset("indoor")
+    d = cfg.refinement.max_correspondence
+    k = d / 0.2
+    small = {**RIGHT, f"fitness@{d:g}": RIGHT["fitness@0.2"], f"fitness@{3 * d:g}": RIGHT["fitness@0.6"],
+             "inlier_rmse": RIGHT["inlier_rmse"] * k,
+             "icp_move_m": RIGHT["icp_move_m"] * cfg.selection.agree_rte_m / 2.0}
+    for key in ("fitness@0.2", "fitness@0.6"):
+        small.pop(key)
+    a, b = features(RIGHT, 1), features(small, 1, cfg)
+    assert set(a) == set(FEATURES)
+    for name in FEATURES:
+        if name == "log_icp_move_deg":
+            continue  # angles are compared with agree_rre_deg, the same in every preset
+        assert a[name] == pytest.approx(b[name], rel=1e-9, abs=1e-12), name
+    with pytest.raises(InputError, match="no fitness"):
+        features({k: v for k, v in RIGHT.items() if not k.startswith("fitness@")}, 1)
+
+
+def test_trust_imports_no_training_code():
+    code = ("import sys, umereg.trust; bad = [m for m in sys.modules if m.startswith(('umereg.training', "
+            "'umereg.benchmarks', 'torch'))]; print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# --------------------------------------------------------------------------- CLI --min-p
+
+
+def test_check_min_p_exit_codes():
+    import typer
+    from rich.console import Console
+
+    from umereg.cli.register_cmd import EXIT_LOW_TRUST, _check_min_p
+
+    class R:
+        p_correct = 0.5
+
+    err = Console(stderr=True, quiet=True)
+    _check_min_p(R, None, err)
+    _check_min_p(R, 0.5, err)  # p >= min_p passes
+    for p, min_p in ((0.5, 0.51), (float("nan"), 0.0)):
+        R.p_correct = p
+        with pytest.raises(typer.Exit) as exc:
+            _check_min_p(R, min_p, err)
+        assert exc.value.exit_code == EXIT_LOW_TRUST == 4
+
+
+@pytest.fixture(scope="module")
+def tiny_pair(tmp_path_factory):
+    from scenes import sample_scene
+
+    from umereg.geometry import invert_T, make_T, rotation_z, transform_points
+    from umereg.io import write_ply
+
+    d = tmp_path_factory.mktemp("trustpair")
+    rng = np.random.default_rng(3)
+    T = make_T(rotation_z(30.0), [2.0, -1.0, 0.0])
+    write_ply(d / "src.ply", transform_points(invert_T(T), sample_scene(rng, 15_000, extent=25.0)))
+    write_ply(d / "tgt.ply", sample_scene(rng, 12_000, extent=25.0))
+    return d / "src.ply", d / "tgt.ply"
+
+
+def test_register_min_p_exit_code(tiny_pair):
+    src, tgt = tiny_pair
+    fast = ("--coloring", "geometric", "--set", "sem.method=voxel", "--set", "n_keypoints=800",
+            "--set", "n_hypotheses=800", "--threads", "1")
+    r = subprocess.run([sys.executable, "-m", "umereg", "register", str(src), str(tgt), "--json", "--min-p", "1.0",
+                        *fast], capture_output=True, text=True, timeout=600)
+    assert r.returncode in (0, 4), r.stderr
+    obj = json.loads(r.stdout)  # the result is printed even when the exit code is 4
+    p = obj["p_correct"]
+    assert 0.0 <= p <= 1.0 and obj["verdict"] in ("ok", "uncertain", "fail")
+    assert r.returncode == (4 if p < 1.0 else 0)
+    if r.returncode == 4:
+        assert "--min-p" in r.stderr
