@@ -921,6 +921,7 @@ class FuzzReport:
     failures: list = field(default_factory=list)
     seconds: float = 0.0
     slowest: float = 0.0
+    slow_cases: list = field(default_factory=list)
 
 
 def fuzz_class(worker: ReadWorker, cls: str, n_cases: int, seed: int, folder: Path) -> FuzzReport:
@@ -931,6 +932,8 @@ def fuzz_class(worker: ReadWorker, cls: str, n_cases: int, seed: int, folder: Pa
         report.n += 1
         report.outcomes[out["kind"]] += 1
         report.slowest = max(report.slowest, out["seconds"])
+        if out["seconds"] > 2.0:
+            report.slow_cases.append((path.name, what, round(out["seconds"], 1), out["kind"]))
         why = is_failure(out)
         if why is not None or (what.endswith(": valid") and out["kind"] != "cloud"):
             report.failures.append((path.name, what, why or "valid seed file not read", out))
@@ -1391,6 +1394,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{rep.outcomes['hang']} | {rep.slowest:.2f} | {rep.seconds:.1f} |", flush=True)
                 if rep.failures:
                     print(_describe(rep, 20), file=sys.stderr)
+                if rep.slow_cases:
+                    print(f"{cls}: reads over 2 s: {rep.slow_cases[:10]}", file=sys.stderr)
     finally:
         worker.close()
     print(f"total: {sum(total.values())} cases, {dict(total)}, failures {bad}")

@@ -917,7 +917,10 @@ def _check_las_header(path: Path, size: int) -> None:
         if count * row > _LAZ_MAX_RATIO * data + (1 << 20):
             raise _err(path, f"corrupt LAZ header: {count} points of {record_length} bytes cannot come from "
                              f"{data} compressed bytes")  # fmt: skip
-        if count == 0 or data < 8:
+        if laszip_vlr is None:
+            raise _err(path, "corrupt LAZ: compressed point format but no 'laszip encoded' VLR")
+        compressor, items = _laz_items(path, laszip_vlr, record_length)
+        if count == 0 or compressor == 1 or data < 8:  # 1: pointwise, no chunks and no chunk table
             return
         fh.seek(point_offset)
         (table,) = struct.unpack("<q", fh.read(8))
@@ -932,8 +935,6 @@ def _check_las_header(path: Path, size: int) -> None:
         if n_chunks > table - point_offset:
             raise _err(path, f"corrupt LAZ: chunk table lists {n_chunks} chunks in {table - point_offset} "
                              "bytes of compressed points")  # fmt: skip
-        if laszip_vlr is None:
-            raise _err(path, "corrupt LAZ: compressed point format but no 'laszip encoded' VLR")
         try:
             import lazrs
         except ImportError:
@@ -955,7 +956,7 @@ def _check_las_header(path: Path, size: int) -> None:
                              f"{table - point_offset - 8}")  # fmt: skip
         if count > total_points:
             raise _err(path, f"corrupt LAZ: header says {count} points, the chunk table holds {total_points}")
-        _check_laz_chunks(path, fh, laszip_vlr, chunks, point_offset + 8, record_length)
+        _check_laz_chunks(path, fh, items, compressor, chunks, point_offset + 8, record_length)
 
 
 # LASzip item types of a fixed size: POINT10 GPSTIME11 RGB12 WAVEPACKET13 POINT14 RGB14 RGBNIR14
@@ -965,18 +966,17 @@ _LAZ_ITEM_SIZES = {6: 20, 7: 8, 8: 6, 9: 29, 10: 30, 11: 6, 12: 8, 13: 29}
 _LAZ_LAYERS = {10: lambda size: 9, 11: lambda size: 1, 12: lambda size: 2, 13: lambda size: 1, 14: lambda size: size}
 
 
-def _check_laz_chunks(path: Path, fh, laszip_vlr: bytes, chunks, start: int, record_length: int) -> None:
-    """The LAZ decoder reserves a chunk's points x point size, and for layered (LAS 1.4
-    point formats) items each layer's declared byte count, before reading them: check
-    both against the chunk's compressed bytes, so a corrupt file cannot make it allocate
-    gigabytes (or abort the process when the allocation fails)."""
+def _laz_items(path: Path, laszip_vlr: bytes, record_length: int) -> tuple[int, list[tuple[int, int, int]]]:
+    """(compressor, items) of the 'laszip encoded' VLR, checked: the decoder trusts each
+    item's own size (not the declared one) and picks its layout from the compressor."""
     if len(laszip_vlr) < 34:
         raise _err(path, "corrupt LAZ: 'laszip encoded' VLR shorter than 34 bytes")
+    (compressor,) = struct.unpack_from("<H", laszip_vlr, 0)
     (n_items,) = struct.unpack_from("<H", laszip_vlr, 32)
-    if len(laszip_vlr) < 34 + 6 * n_items:
+    if len(laszip_vlr) < 34 + 6 * n_items or n_items == 0:
         raise _err(path, f"corrupt LAZ: 'laszip encoded' VLR lists {n_items} items in {len(laszip_vlr)} bytes")
     items = [struct.unpack_from("<HHH", laszip_vlr, 34 + 6 * i) for i in range(n_items)]
-    for kind, size, _ in items:  # the decoder uses each item's own size, not the declared one
+    for kind, size, _ in items:
         natural = _LAZ_ITEM_SIZES.get(kind, size)
         if kind not in _LAZ_ITEM_SIZES and kind not in (0, 14):
             raise _err(path, f"corrupt LAZ: unknown item type {kind} in the 'laszip encoded' VLR")
@@ -985,8 +985,20 @@ def _check_laz_chunks(path: Path, fh, laszip_vlr: bytes, chunks, start: int, rec
     if sum(size for _, size, _ in items) != record_length:
         raise _err(path, f"corrupt LAZ: items of {sum(size for _, size, _ in items)} bytes for "
                          f"{record_length}-byte points")  # fmt: skip
+    layered = [kind in _LAZ_LAYERS for kind, _, _ in items]
+    if compressor not in (1, 2, 3) or (compressor == 3) != all(layered) or (compressor < 3 and any(layered)):
+        raise _err(path, f"corrupt LAZ: compressor {compressor} does not fit item types "
+                         f"{[kind for kind, _, _ in items]}")  # fmt: skip
+    return compressor, items
+
+
+def _check_laz_chunks(path: Path, fh, items, compressor: int, chunks, start: int, record_length: int) -> None:
+    """The LAZ decoder reserves a chunk's points x point size, and for layered (LAS 1.4
+    point formats) items each layer's declared byte count, before reading them: check
+    both against the chunk's compressed bytes, so a corrupt file cannot make it allocate
+    gigabytes (or abort the process when the allocation fails)."""
     item_size = max(sum(size for _, size, _ in items), record_length, 1)
-    layered = any(kind in _LAZ_LAYERS for kind, _, _ in items)
+    layered = compressor == 3
     n_layers = sum(_LAZ_LAYERS[kind](size) for kind, size, _ in items if kind in _LAZ_LAYERS)
     raw_first = sum(size for _, size, _ in items)
     for k, (n_points, n_bytes) in enumerate(chunks):

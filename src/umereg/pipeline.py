@@ -281,21 +281,68 @@ class Registrar:
         return k.first_pass if 0 < k.first_pass < k.n_keypoints else 0
 
     def _prepare(self, raw: np.ndarray, name: str, coloring: Coloring, timer: "_Timer") -> PreparedCloud:
+        local, origin = self._equalize(raw, name, timer)
+        with timer.stage("coloring"), _torch_threads(self.config.coloring.threads):
+            features = self._color(local, origin, coloring)
+        return self._finish(raw, name, local, origin, features, coloring, timer)
+
+    def _prepare_two(self, raws: list[np.ndarray], names: list[str], colorings: list[Coloring],
+                     timers: list["_Timer"]) -> list[PreparedCloud]:
+        """Both clouds of a pair: SEM one after the other (its numba kernels use every
+        core), then both colorings at once in two threads (one torch thread each: torch
+        releases the GIL, and a single network pass barely gains from a second thread),
+        then the rest. The same clouds as two ``_prepare`` calls, in less time."""
+        eq = [self._equalize(raw, name, t) for raw, name, t in zip(raws, names, timers)]
+        threads = self.config.coloring.threads
+        if threads != 1 or len(raws) != 2:
+            feats = []
+            for (local, origin), col, t in zip(eq, colorings, timers):
+                with t.stage("coloring"), _torch_threads(threads):
+                    feats.append(self._color(local, origin, col))
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            def work(i: int) -> tuple[np.ndarray, float]:
+                t0 = time.perf_counter()
+                return self._color(eq[i][0], eq[i][1], colorings[i]), time.perf_counter() - t0
+
+            c0 = time.process_time()
+            with _torch_threads(1), ThreadPoolExecutor(2) as pool:
+                results = list(pool.map(work, range(2)))
+            cpu = time.process_time() - c0  # process-wide: split between the clouds by wall share
+            feats = [r[0] for r in results]
+            walls = [r[1] for r in results]
+            for t, w in zip(timers, walls):
+                if t.progress is not None:
+                    t.progress("coloring")
+                t.timings["coloring"] = t.timings.get("coloring", 0.0) + w
+                t.cpu_times["coloring"] = t.cpu_times.get("coloring", 0.0) + cpu * w / max(sum(walls), 1e-12)
+        return [self._finish(raw, name, local, origin, f, col, t)
+                for raw, name, (local, origin), f, col, t in zip(raws, names, eq, feats, colorings, timers)]
+
+    def _equalize(self, raw: np.ndarray, name: str, timer: "_Timer") -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
-        seed = cfg.seed
-        n_threads = cfg.n_threads or numba.get_num_threads()
         check_geometry(raw, name, min_extent=cfg.sem.voxel_size)
         with timer.stage("sem"):
-            sem_points = equalize(raw, cfg.sem, seed=seed)
+            sem_points = equalize(raw, cfg.sem, seed=cfg.seed)
         check_count(sem_points, name, cfg.min_points)
         origin = sem_points.mean(axis=0)
-        local = sem_points - origin
-        with timer.stage("coloring"), _torch_threads(cfg.coloring.threads):
-            features = np.asarray(coloring(local, origin=origin), dtype=np.float32)
+        return sem_points - origin, origin
+
+    @staticmethod
+    def _color(local: np.ndarray, origin: np.ndarray, coloring: Coloring) -> np.ndarray:
+        features = np.asarray(coloring(local, origin=origin), dtype=np.float32)
         if features.shape[0] != len(local) or features.ndim != 2:
             raise ValueError(f"coloring {coloring!r} returned shape {features.shape} for {len(local)} points")
         if not np.all(np.isfinite(features)):
             raise ValueError(f"coloring {getattr(coloring, 'name', coloring)!r} returned non-finite features")
+        return features
+
+    def _finish(self, raw: np.ndarray, name: str, local: np.ndarray, origin: np.ndarray, features: np.ndarray,
+                coloring: Coloring, timer: "_Timer") -> PreparedCloud:
+        cfg = self.config
+        seed = cfg.seed
+        n_threads = cfg.n_threads or numba.get_num_threads()
         with timer.stage("keypoints"):
             # a prefix of one seeded permutation: the first n keypoints of a cloud prepared
             # with more are exactly the keypoints of one prepared with n (with_keypoints)
@@ -333,17 +380,24 @@ class Registrar:
         t_start = time.perf_counter()
         with _threads(cfg.n_threads):
             n_threads = cfg.n_threads or numba.get_num_threads()
-            prepared = []
-            for cloud, name, coloring in ((source, "source", self.colorings[0]), (target, "target", self.colorings[1])):
+            prepared: list[Any] = [source, target]
+            todo = []  # (index, raw, name, coloring, timer) of the clouds still to prepare
+            for i, (cloud, name) in enumerate(((source, "source"), (target, "target"))):
                 if isinstance(cloud, PreparedCloud):
                     self._check_compatible(cloud, name)
-                    prepared.append(cloud)
                 else:
                     ct = _Timer(progress)
                     with ct.stage("io"):
                         raw = as_points(cloud, name=name)
-                    prepared.append(self._prepare(raw, name, coloring, ct))
-                    timer.merge(ct)
+                    todo.append((i, raw, name, self.colorings[i], ct))
+            if len(todo) == 2:
+                made = self._prepare_two([x[1] for x in todo], [x[2] for x in todo], [x[3] for x in todo],
+                                         [x[4] for x in todo])
+            else:
+                made = [self._prepare(raw, name, col, ct) for _, raw, name, col, ct in todo]
+            for (i, *_, ct), cloud in zip(todo, made):
+                prepared[i] = cloud
+                timer.merge(ct)
             src, tgt = prepared
             if src.features.shape[1] != tgt.features.shape[1]:
                 raise ValueError("source and target colorings have different feature dimensions")

@@ -65,7 +65,7 @@ ROWS_DIR = Path("runs/trust")
 CACHE_DIR = Path("runs/train_cache_hard")
 KITTI_ROOT = Path("../shared/data/kitti")
 MODEL_OUT = Path("src/umereg/weights/trust_outdoor.json")
-PARTS = ("train", "val_synth", "val_real")
+PARTS = ("train", "train_sem", "val_synth", "val_real")
 
 
 # =========================================================================== rows
@@ -229,10 +229,8 @@ def _cache_index(cache_dir: Path) -> list[dict]:
     return out
 
 
-def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log) -> None:
-    from umereg.geometry import invert_T
-
-    rows = Rows(out / "train.jsonl")
+def _sem_groups(n_groups: int, seed: int, log):
+    """Groups of six cached training pairs (two from each of three worlds), SEM points."""
     index = [e for e in _cache_index(CACHE_DIR) if int(e["spec"]["world_seed"]) < 900]
     by_world: dict[int, list[dict]] = {}
     for e in index:
@@ -240,21 +238,79 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log) -> No
     worlds = sorted(w for w, es in by_world.items() if len(es) >= 2)
     rng = np.random.default_rng([seed, 0x7257])
     order = [int(w) for w in rng.permutation(worlds)]
-    log(f"train: {len(index)} cached training pairs in {len(by_world)} worlds, {len(worlds)} with >= 2 pairs")
-    reg, _ = _registrar(voxel_sem=True)
+    log(f"train_sem: {len(index)} cached training pairs in {len(by_world)} worlds, {len(worlds)} with >= 2 pairs")
     for g in range(n_groups):
-        if budget.spent():
-            log(f"train: CPU budget spent ({budget.used:.0f} s) before group {g}")
-            break
         ws = order[3 * g: 3 * g + 3]
         if len(ws) < 3:
-            break
-        group = f"g{g:02d}"
+            return
         members = []
         for w in ws:
             es = sorted(by_world[w], key=lambda e: e["key"])
             pick = rng.choice(len(es), 2, replace=False)
-            members.extend(es[int(i)] for i in sorted(pick))
+            members.extend(dict(es[int(i)]) for i in sorted(pick))
+
+        def load(members=members):
+            for e in members:
+                with np.load(e["path"]) as z:
+                    e["src"], e["tgt"], e["T"] = z["src"].astype(np.float64), z["tgt"].astype(np.float64), z["T"].copy()
+        yield members, load
+
+
+def _raw_groups(n_groups: int, seed: int, log, config: Path = Path("configs/train_outdoor_hard.json")):
+    """Groups of six freshly simulated raw training pairs (two in each of three training
+    worlds), drawn like the hard training data (``pair_specs`` of ``config``: HDL-64 /
+    HDL-32 / VLP-16, 0.5-75 m, random yaw, tilted mounts, limited FOV), but kept as raw
+    scans - no SEM, no crop - so that they go through the whole pipeline as at inference."""
+    import hashlib
+    from dataclasses import asdict, replace
+
+    from umereg.training.config import load_train_config
+    from umereg.training.data import pair_specs, yaw_pair
+    from umereg.sim import limit_fov, simulate_pair
+
+    cfg = load_train_config(config).data
+    specs = pair_specs(cfg, "train", 6 * n_groups, seed + 0x7A3)
+    log(f"train_raw: {len(specs)} simulated pairs from {config} (worlds {min(cfg.world_seeds)}-{max(cfg.world_seeds)})")
+    for g in range(n_groups):
+        members = []
+        for k in range(6):
+            sp = specs[6 * g + k]
+            if k % 2 == 1:  # two pairs per world
+                sp = replace(sp, world_seed=members[-1]["spec"]["world_seed"])
+            d = asdict(sp)
+            d = {**d, "tilt_src": list(d["tilt_src"]), "tilt_tgt": list(d["tilt_tgt"]),
+                 "fov_src": list(d["fov_src"]), "fov_tgt": list(d["fov_tgt"])}
+            key = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+            members.append({"key": key, "spec": d, "_spec": sp})
+
+        def load(members=members):
+            for e in members:
+                sp = e["_spec"]
+                s, t, T = simulate_pair(world_seed=sp.world_seed, sensor=sp.sensor, distance_m=sp.distance_m,
+                                        yaw_deg=sp.heading_deg, seed=sp.sim_seed, source_tilt_deg=tuple(sp.tilt_src),
+                                        target_tilt_deg=tuple(sp.tilt_tgt))
+                s, t = limit_fov(s, *sp.fov_src), limit_fov(t, *sp.fov_tgt)
+                e["src"], e["tgt"], e["T"] = yaw_pair(s[:, :3].astype(np.float64), t[:, :3].astype(np.float64), T,
+                                                      sp.yaw_src, sp.yaw_tgt)
+        yield members, load
+
+
+def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: bool = True) -> None:
+    """``train`` (raw simulated scans, full pipeline) or ``train_sem`` (cached SEM points)."""
+    from umereg.geometry import invert_T
+
+    part = "train" if raw else "train_sem"
+    rows = Rows(out / f"{part}.jsonl")
+    reg, _ = _registrar(voxel_sem=not raw)
+    groups = _raw_groups(n_groups, seed, log) if raw else _sem_groups(n_groups, seed, log)
+    for g, (members, load) in enumerate(groups):
+        if budget.spent():
+            log(f"{part}: CPU budget spent ({budget.used:.0f} s) before group {g}")
+            break
+        group = f"g{g:02d}"
+        c0 = time.process_time()
+        load()
+        log(f"{part} group {g}: clouds loaded in {time.process_time() - c0:.1f} CPU s (not counted as registration)")
         prep = _Prepared(reg)
         poses = {}
         for e in members:
@@ -273,14 +329,14 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log) -> No
             s = prep.get(("s", e["key"]), lambda e=e: e["src"], "source")
             t = prep.get(("t", e["key"]), lambda e=e: e["tgt"], "target")
             sp = e["spec"]
-            meta = {"cache_key": e["key"], "world": sp["world_seed"], "sensor": sp["sensor"],
+            meta = {"key": e["key"], "spec": e["spec"], "world": sp["world_seed"], "sensor": sp["sensor"],
                     "distance_m": sp["distance_m"], "heading_deg": sp["heading_deg"],
                     "tilted": any(sp.get(k, [0, 0]) != [0.0, 0.0] for k in ("tilt_src", "tilt_tgt")),
                     "fov_limited": any(sp.get(k, [360, 0])[0] < 360 for k in ("fov_src", "fov_tgt"))}
-            row = _register(reg, s, t, e["T"], part="train", rid=rid, kind="pair", neg_type=None, group=group,
+            row = _register(reg, s, t, e["T"], part=part, rid=rid, kind="pair", neg_type=None, group=group,
                             meta=meta, cpu_prep=prep.take_cpu())
             rows.write(row)
-            log(f"train {rid}: w{sp['world_seed']} {sp['distance_m']:.0f} m rre {row['rre']:.2f} rte {row['rte']:.2f} "
+            log(f"{part} {rid}: w{sp['world_seed']} {sp['distance_m']:.0f} m rre {row['rre']:.2f} rte {row['rte']:.2f} "
                 f"ok {row['correct']} passes {row['passes']} cpu {row['cpu_s']:.1f} (total {budget.used:.0f})")
         # negatives among the group's clouds: two same-world > 120 m apart, two cross-world
         negs = []
@@ -303,10 +359,10 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log) -> No
             t = prep.get(("t", y["key"]), lambda y=y: y["tgt"], "target")
             meta = {"world_src": x["spec"]["world_seed"], "world_tgt": y["spec"]["world_seed"],
                     "source_key": x["key"], "target_key": y["key"], "distance_m": dist}
-            row = _register(reg, s, t, T, part="train", rid=rid, kind="negative", neg_type=neg_type, group=group,
+            row = _register(reg, s, t, T, part=part, rid=rid, kind="negative", neg_type=neg_type, group=group,
                             meta=meta, cpu_prep=prep.take_cpu())
             rows.write(row)
-            log(f"train {rid}: fit {row['signals']['fitness@0.2']:.3f} agree {row['signals']['agreement']:.1f} "
+            log(f"{part} {rid}: fit {row['signals']['fitness@0.2']:.3f} agree {row['signals']['agreement']:.1f} "
                 f"passes {row['passes']} cpu {row['cpu_s']:.1f} (total {budget.used:.0f})")
 
 
@@ -780,8 +836,8 @@ def main(argv: list[str] | None = None) -> int:
         log = lambda msg: print(msg, flush=True)  # noqa: E731
         budget = _Budget(args.cpu_budget)
         out = Path(args.out)
-        if args.part == "train":
-            build_train(out, args.groups, args.seed, budget, log)
+        if args.part in ("train", "train_sem"):
+            build_train(out, args.groups, args.seed, budget, log, raw=args.part == "train")
         elif args.part == "val_synth":
             build_val_synth(out, args.pairs, args.seed, budget, log)
         else:
