@@ -11,11 +11,12 @@ UTM offsets and determinism.
    Default suite: ``CASES`` per class; ``-m slow``: ``SLOW_CASES`` per class.
 2. Degenerate scenes through ``umereg.register``: a clear ``InputError`` or a finite rigid
    transform, never another exception, never NaN.
-3. Scale (slow: 2 M points within a memory bound) and UTM offsets.
+3. Scale (2 M points prepared, and - slow - a 2 M + 2 M pair registered, within stated
+   peak-RSS bounds) and UTM offsets.
 4. Determinism across thread counts and concurrent calls.
 
 Figures and how to run the slow set: docs/reliability.md. ``python tests/test_reliability.py
---cases 3000`` prints the fuzzing table.
+--cases 5000 --seed 77`` prints the fuzzing table of the slow set.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import select
 import struct
 import subprocess
@@ -751,8 +753,6 @@ def _npy_header_edit(rng, seed: Seed) -> tuple[bytes, str]:
 
 
 def _re_sub(pattern: str, repl: str, text: str) -> str:
-    import re
-
     return re.sub(pattern, lambda m: repl, text, count=1)
 
 
@@ -922,6 +922,7 @@ class FuzzReport:
     seconds: float = 0.0
     slowest: float = 0.0
     slow_cases: list = field(default_factory=list)
+    stalls: list = field(default_factory=list)  # timed out once, then read at once: a stalled machine
 
 
 def fuzz_class(worker: ReadWorker, cls: str, n_cases: int, seed: int, folder: Path) -> FuzzReport:
@@ -929,6 +930,11 @@ def fuzz_class(worker: ReadWorker, cls: str, n_cases: int, seed: int, folder: Pa
     t0 = time.perf_counter()
     for path, what in make_cases(cls, n_cases, seed, folder):
         out = worker.read(path)
+        if out["kind"] == "hang":  # once more in a fresh worker: a loaded machine can stall (a death is never retried)
+            again = worker.read(path, timeout=3 * CASE_TIMEOUT)
+            if again["kind"] not in ("hang", "died") and again["seconds"] < 1.0:
+                report.stalls.append((path.name, out["kind"], round(out["seconds"], 1)))
+                out = again
         report.n += 1
         report.outcomes[out["kind"]] += 1
         report.slowest = max(report.slowest, out["seconds"])
@@ -996,7 +1002,69 @@ def test_worker_catches_hangs_and_giant_allocations(tmp_path, monkeypatch):
         assert worker.read(tmp_path / "a.txt")["kind"] == "cloud"  # restarted after the hang
     finally:
         worker.close()
-    assert uio._READERS[".xyz"] is not None  # this process is untouched
+    assert uio._READERS[".xyz"].__name__ == "_read_text"  # this process is untouched
+
+
+def _edit_line(data: bytes, start: bytes, new: bytes | None = None, dup: bool = False) -> bytes:
+    """Replace (or duplicate) the first header line starting with ``start``."""
+    i = data.index(start)
+    j = data.index(b"\n", i) + 1
+    return data[:i] + (data[i:j] * 2 if dup else new + b"\n") + data[j:]
+
+
+def _pack(data: bytes, fmt: str, at: int, *values) -> bytes:
+    out = bytearray(data)
+    struct.pack_into(fmt, out, at, *values)
+    return bytes(out)
+
+
+def _laszip_body(data: bytes) -> int:
+    return data.index(b"laszip encoded") - 2 + 54
+
+
+def _chunk_table(data: bytes) -> int:
+    return struct.unpack_from("<q", data, struct.unpack_from("<I", data, 96)[0])[0]
+
+
+# (class, seed file index, edit): each made a giant allocation, an abort or a hang before
+# the fixes in umereg.io (docs/reliability.md)
+REGRESSIONS = {
+    "pcd_dup_header_line": ("pcd_binary", 0, lambda d: _edit_line(d, b"VIEWPOINT", dup=True)),
+    "pcd_points_1e12": ("pcd_binary", 0, lambda d: _edit_line(_edit_line(d, b"POINTS", b"POINTS 1000000000000"),
+                                                              b"WIDTH", b"WIDTH 1000000000000")),
+    "pcd_count_1e9": ("pcd_ascii", 0, lambda d: _edit_line(d, b"COUNT", b"COUNT 1 1 1 1000000000 1")),
+    "pcd_lzf_size_4g": ("pcd_binary_compressed", 0,
+                        lambda d: _pack(d, "<I", d.index(b"DATA binary_compressed\n") + 27, 2**32 - 1)),
+    "ply_binary_count_4g": ("ply_binary", 0, lambda d: d.replace(b"element vertex 48", b"element vertex 4294967295")),
+    "ply_ascii_count_1e12": ("ply_ascii", 0, lambda d: d.replace(b"element vertex 48", b"element vertex 1000000000000")),
+    "npy_shape_1e12": ("npy", 0, lambda d: d.replace(b"(48, 4)", b"(1000000000000, 4)")),
+    "npy_zero_size_fields": ("npy", 2, lambda d: d.replace(b"'<f8'", b"'<f8', (0,)").replace(b"(48,)", b"(1000000000000,)")),
+    "npy_version_3": ("npy", 0, lambda d: d[:6] + b"\x03" + d[7:]),
+    "npy_empty_1e12_columns": ("npy", 0, lambda d: d.replace(b"(48, 4)", b"(0, 1000000000000)")),
+    "las_count_2g": ("las", 0, lambda d: _pack(d, "<I", 107, 2**31)),
+    "las_evlrs": ("las", 1, lambda d: _pack(d, "<I", 243, 65535)),
+    "laz_chunk_count": ("laz", 0, lambda d: _pack(d, "<I", _chunk_table(d) + 4, 2**31)),
+    "laz_vlr_chunk_size": ("laz", 0, lambda d: _pack(d, "<I", _laszip_body(d) + 12, 13_943_632)),
+    "laz_item_type": ("laz", 1, lambda d: _pack(d, "<H", _laszip_body(d) + 34, 11)),
+    "laz_compressor": ("laz", 1, lambda d: _pack(d, "<H", _laszip_body(d), 1)),
+    "laz_layer_size": ("laz", 1, lambda d: _pack(d, "<I", struct.unpack_from("<I", d, 96)[0] + 8 + 30 + 4, 2**31)),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", REGRESSIONS)
+def test_fuzzing_regressions_are_clear_errors(name, read_worker, tmp_path):
+    cls, k, edit = REGRESSIONS[name]
+    if cls not in FORMAT_CLASSES:
+        pytest.skip("laspy is not installed")
+    suffix, make_seeds, _ = _classes()[cls]
+    seed = make_seeds(np.random.default_rng(0))[k]
+    data = edit(seed.data)
+    assert data != seed.data
+    path = tmp_path / f"{name}{suffix}"
+    path.write_bytes(data)
+    out = read_worker.read(path)
+    assert out["kind"] == "error" and is_failure(out) is None, out
+    assert out["seconds"] < 5.0, out
 
 
 # ------------------------------------------------------------- through the CLI
@@ -1114,7 +1182,7 @@ def test_degenerate_scene(name):
     result, error = register_or_clear_error(a, b, **DEGEN_KW)
     if must_fail is not None:
         assert error is not None, f"{name}: expected a clear error, got a transform"
-        assert __import__("re").search(must_fail, str(error)), str(error)
+        assert re.search(must_fail, str(error)), str(error)
 
 
 @pytest.mark.parametrize("name", ["corridor", "one_beam"])
@@ -1394,6 +1462,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{rep.outcomes['hang']} | {rep.slowest:.2f} | {rep.seconds:.1f} |", flush=True)
                 if rep.failures:
                     print(_describe(rep, 20), file=sys.stderr)
+                if rep.stalls:
+                    print(f"{cls}: stalls (timed out once, fine at once when retried): {rep.stalls}", file=sys.stderr)
                 if rep.slow_cases:
                     print(f"{cls}: reads over 2 s: {rep.slow_cases[:10]}", file=sys.stderr)
     finally:

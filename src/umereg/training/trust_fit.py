@@ -256,11 +256,14 @@ def _sem_groups(n_groups: int, seed: int, log):
         yield members, load
 
 
-def _raw_groups(n_groups: int, seed: int, log, config: Path = Path("configs/train_outdoor_hard.json")):
+def _raw_groups(n_groups: int, seed: int, log, configs=(Path("configs/train_outdoor_hard.json"),
+                                                          Path("configs/train_outdoor.json"))):
     """Groups of six freshly simulated raw training pairs (two in each of three training
-    worlds), drawn like the hard training data (``pair_specs`` of ``config``: HDL-64 /
-    HDL-32 / VLP-16, 0.5-75 m, random yaw, tilted mounts, limited FOV), but kept as raw
-    scans - no SEM, no crop - so that they go through the whole pipeline as at inference."""
+    worlds), kept as raw scans - no SEM, no crop - so that they go through the whole
+    pipeline as at inference. Even groups are drawn like the hard training data
+    (``pair_specs`` of train_outdoor_hard.json: HDL-64 / HDL-32 / VLP-16, 0.5-75 m, random
+    yaw, tilted mounts, limited FOV), odd ones like the first training data
+    (train_outdoor.json: HDL-64 / HDL-32, 5-50 m, random yaw), which register more often."""
     import hashlib
     from dataclasses import asdict, replace
 
@@ -268,20 +271,22 @@ def _raw_groups(n_groups: int, seed: int, log, config: Path = Path("configs/trai
     from umereg.training.data import pair_specs, yaw_pair
     from umereg.sim import limit_fov, simulate_pair
 
-    cfg = load_train_config(config).data
-    specs = pair_specs(cfg, "train", 6 * n_groups, seed + 0x7A3)
-    log(f"train_raw: {len(specs)} simulated pairs from {config} (worlds {min(cfg.world_seeds)}-{max(cfg.world_seeds)})")
+    cfgs = [load_train_config(c).data for c in configs]
+    offset = [0, 120]  # the second list starts at other worlds
+    specs = [pair_specs(c, "train", 6 * n_groups + o, seed + 0x7A3 + i)[o:] for i, (c, o) in enumerate(zip(cfgs, offset))]
+    log(f"train: simulated pairs drawn like {', '.join(map(str, configs))} (training worlds only)")
     for g in range(n_groups):
+        which = g % len(cfgs)
         members = []
         for k in range(6):
-            sp = specs[6 * g + k]
+            sp = specs[which][6 * (g // len(cfgs)) + k]
             if k % 2 == 1:  # two pairs per world
                 sp = replace(sp, world_seed=members[-1]["spec"]["world_seed"])
             d = asdict(sp)
             d = {**d, "tilt_src": list(d["tilt_src"]), "tilt_tgt": list(d["tilt_tgt"]),
                  "fov_src": list(d["fov_src"]), "fov_tgt": list(d["fov_tgt"])}
             key = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-            members.append({"key": key, "spec": d, "_spec": sp})
+            members.append({"key": key, "spec": d, "_spec": sp, "data": Path(configs[which]).stem})
 
         def load(members=members):
             for e in members:
@@ -310,17 +315,17 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: 
         group = f"g{g:02d}"
         c0 = time.process_time()
         load()
-        log(f"{part} group {g}: clouds loaded in {time.process_time() - c0:.1f} CPU s (not counted as registration)")
-        prep = _Prepared(reg)
         poses = {}
         for e in members:
-            with np.load(e["path"]) as z:
-                e["src"], e["tgt"], e["T"] = z["src"].astype(np.float64), z["tgt"].astype(np.float64), z["T"].copy()
             Ts, Tt = sim_world_poses(e["spec"])
             err = np.abs(invert_T(Tt) @ Ts - e["T"]).max()
             poses[e["key"]] = (Ts, Tt) if err < 1e-3 else None
             if err >= 1e-3:
                 log(f"train: pose replay of {e['key']} off by {err:.3g}: no same-world negatives from it")
+        c_load = time.process_time() - c0
+        budget.t0 += c_load  # simulation / loading is not registration
+        log(f"{part} group {g}: clouds loaded in {c_load:.1f} CPU s (not counted in the budget)")
+        prep = _Prepared(reg)
         # positives (and hard cases)
         for e in members:
             rid = f"pair/{e['key']}"
@@ -329,7 +334,7 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: 
             s = prep.get(("s", e["key"]), lambda e=e: e["src"], "source")
             t = prep.get(("t", e["key"]), lambda e=e: e["tgt"], "target")
             sp = e["spec"]
-            meta = {"key": e["key"], "spec": e["spec"], "world": sp["world_seed"], "sensor": sp["sensor"],
+            meta = {"key": e["key"], "spec": e["spec"], "data": e.get("data", "train_cache_hard"), "world": sp["world_seed"], "sensor": sp["sensor"],
                     "distance_m": sp["distance_m"], "heading_deg": sp["heading_deg"],
                     "tilted": any(sp.get(k, [0, 0]) != [0.0, 0.0] for k in ("tilt_src", "tilt_tgt")),
                     "fov_limited": any(sp.get(k, [360, 0])[0] < 360 for k in ("fov_src", "fov_tgt"))}
@@ -719,7 +724,8 @@ def fit_command(args) -> dict:
     from umereg.trust import FEATURES, TrustModel
 
     rows_dir = Path(args.rows)
-    train = load_rows([rows_dir / "train.jsonl"])
+    train_parts = args.train.split(",")
+    train = load_rows([rows_dir / f"{p}.jsonl" for p in train_parts])
     if not train:
         raise SystemExit(f"no training rows under {rows_dir} (run `build --part train` first)")
     names = tuple(args.features.split(",")) if args.features else tuple(FEATURES)
@@ -776,8 +782,9 @@ def fit_command(args) -> dict:
     model["provenance"] = {
         "date": _dt.date.today().isoformat(),
         "command": "python -m umereg.training.trust_fit fit " + " ".join(args.argv),
-        "data": {"train": f"{rows_dir}/train.jsonl (cached simulated pairs of training worlds < 900, "
-                          f"{CACHE_DIR}, sem.method=voxel)",
+        "data": {"train": ", ".join(f"{rows_dir}/{p}.jsonl" for p in train_parts) +
+                          " (train: raw scans simulated in training worlds < 900, full outdoor pipeline; train_sem: "
+                          f"cached SEM points of {CACHE_DIR}, sem.method=voxel)",
                  "held_out": f"{rows_dir}/val_synth.jsonl (synthetic_v1 kitti/rotkitti/lokitti, worlds >= 1000), "
                              f"{rows_dir}/val_real.jsonl (real KITTI 00, pairs.txt)"},
         "counts": counts, "lambda": lam,
@@ -822,6 +829,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--cpu-budget", type=float, default=0.0, help="stop (between groups) after this many CPU s (0: none)")
     f = sub.add_parser("fit", help="fit the logistic regression on the rows and report")
     f.add_argument("--rows", default=str(ROWS_DIR))
+    f.add_argument("--train", default="train", help="comma-separated parts to fit on (train, train_sem)")
     f.add_argument("--out", default=str(MODEL_OUT))
     f.add_argument("--features", default=None, help="comma-separated names of umereg.trust.FEATURES (default: all)")
     f.add_argument("--lam", type=float, default=None, help="L2 weight (default: by grouped 5-fold CV)")
