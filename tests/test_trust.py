@@ -192,3 +192,51 @@ def test_register_min_p_exit_code(tiny_pair):
     assert r.returncode == (4 if p < 1.0 else 0)
     if r.returncode == 4:
         assert "--min-p" in r.stderr
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+def test_fit_metrics_and_sign_bounds():
+    from umereg.training.trust_fit import auroc, choose_thresholds, ece, fit_logistic, predict
+
+    y = np.array([0, 0, 1, 1], float)
+    assert auroc(np.array([0.1, 0.4, 0.35, 0.8]), y) == pytest.approx(0.75)
+    assert auroc(np.array([0.1, 0.2, 0.3, 0.4]), y) == 1.0
+    assert ece(np.array([0.05, 0.05, 0.95, 0.95]), y) == pytest.approx(0.05)
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(400, 2))
+    yy = (X[:, 0] + 0.3 * rng.normal(size=400) > 0).astype(float)  # feature 1 is noise
+    w, b, m, s = fit_logistic(X, yy, 1.0, signs=[1, -1])
+    assert w[0] > 1.0 and w[1] <= 0.0
+    w2, *_ = fit_logistic(-X, yy, 1.0, signs=[1, 0])  # the right direction is negative: bounded at 0
+    assert w2[0] == 0.0
+    p = predict(X, w, b, m, s)
+    th = choose_thresholds(p, yy)
+    assert 0.0 <= th["fail"] <= th["ok"] <= 1.0
+    assert np.mean(p[yy == 0] >= th["ok"]) <= 0.01
+
+
+def test_fit_reproduces_shipped_coefficients(tmp_path):
+    """The shipped JSON is what `trust_fit fit` makes of the rows in training/trust (when present)."""
+    import argparse
+    import shutil
+    from pathlib import Path
+
+    rows = Path(__file__).resolve().parents[1] / "training" / "trust"
+    if not (rows / "train.jsonl").is_file():
+        pytest.skip("training/trust/train.jsonl is absent (the trust data set is built by trust_fit build)")
+    from umereg.training.trust_fit import fit_command
+
+    for f in rows.glob("*.jsonl"):
+        shutil.copy(f, tmp_path / f.name)
+    out = tmp_path / "trust.json"
+    args = argparse.Namespace(rows=str(tmp_path), train="train", out=str(out), features=None, lam=None, plot="",
+                              free_signs=False, unbalanced=False, argv=[])
+    fit_command(args)
+    new, shipped = json.loads(out.read_text()), _valid()
+    assert new["features"] == shipped["features"]
+    np.testing.assert_allclose(new["coef"], shipped["coef"], atol=1e-4)
+    np.testing.assert_allclose(new["mean"], shipped["mean"], atol=1e-9)
+    assert new["thresholds"]["ok"] == shipped["thresholds"]["ok"]
+    assert new["thresholds"]["fail"] == shipped["thresholds"]["fail"]

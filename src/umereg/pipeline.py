@@ -42,6 +42,7 @@ from umereg.inputs import as_points
 from umereg.matching import match
 from umereg.refinement import IcpCloud, alignment_stats, fitness_prepared, prepare_icp, refine_prepared
 from umereg.result import RegistrationResult
+from umereg.trust import assess
 from umereg.selection import (
     FeatureCorrelationScorer,
     SelectionSource,
@@ -430,6 +431,7 @@ class Registrar:
                 T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
                 fit = fitness_prepared(src.icp, tgt.icp, T_local, cfg.refinement.max_correspondence, n_threads)
                 info["signals"] = _signals(p, T_local, src, tgt, cfg, n_threads)
+                p_correct, verdict = assess(info["signals"], info["passes"], cfg)
 
         compose = lambda T: translation_T(tgt.origin) @ T @ translation_T(-src.origin)  # noqa: E731
         timer.timings["total"] = time.perf_counter() - t_start
@@ -451,6 +453,8 @@ class Registrar:
             n_hypotheses=int(sum(len(q["R"]) for q in passes)),
             timings=timer.timings,
             fitness=fit,
+            p_correct=p_correct,
+            verdict=verdict,
             info=info,
             diagnostics=diag,
         )

@@ -47,7 +47,6 @@ def register_command(
 
     Exit code 4: registered, but p_correct < --min-p (docs/confidence.md)."""
     from rich.console import Console
-    from rich.table import Table
 
     import umereg
     from umereg.config import preset as make_preset
@@ -93,22 +92,15 @@ def register_command(
     out = Console()
     out.print(f"[bold]T_target_source[/] ({source.name} -> {target.name}):")
     out.print(_format_matrix(result.T_target_source), highlight=False)
-    table = Table(show_header=True, header_style="bold")
-    table.add_column("score")
-    table.add_column("confidence")
-    table.add_column("fitness")
-    table.add_column("p_correct")
-    table.add_column("verdict")
-    table.add_column("hypotheses")
-    table.add_column("time (s)")
-    table.add_row(
-        f"{result.score:.4g}", f"{result.confidence:.2f}", f"{result.fitness:.2f}",
-        "n/a" if result.p_correct != result.p_correct else f"{result.p_correct:.3f}", result.verdict,
-        str(result.n_hypotheses), f"{result.timings.get('total', float('nan')):.2f}",
-    )
-    out.print(table)
+    # one plain line: a table's headers get cut ("confid…") on narrow or piped terminals
+    out.print(f"score {result.score:.4g}  confidence {result.confidence:.2f}  fitness {result.fitness:.2f}  "
+              f"hypotheses {result.n_hypotheses}  passes {result.info.get('passes', 1)}  "
+              f"time {result.timings.get('total', float('nan')):.2f} s", highlight=False)
     stages = ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items() if k not in ("total",))
     out.print(f"[dim]stages (s): {stages}[/]", highlight=False)
+    p_text = "n/a" if result.p_correct != result.p_correct else f"{result.p_correct:.3f}"
+    out.print(f"p_correct {p_text} (probability the answer is within 1.5 deg / 0.6 m), verdict [bold]{result.verdict}[/]",
+              highlight=False)
     if result.verdict == "fail":
         out.print("[yellow]verdict fail: the evidence says this answer is most likely wrong[/]")
     elif result.verdict == "uncertain":

@@ -6,7 +6,7 @@
     python -m umereg.training.trust_fit fit                     # -> src/umereg/weights/trust_outdoor.json
 
 ``build`` registers pairs with ``umereg.Registrar`` (each cloud prepared once, one
-thread) and appends one JSON row per registration to ``runs/trust/<part>.jsonl``:
+thread) and appends one JSON row per registration to ``training/trust/<part>.jsonl``:
 the pipeline's ``info["signals"]`` and ``info["passes"]``, the errors against the ground
 truth and the label ``correct`` (RRE <= 1.5 deg and RTE <= 0.6 m). A rerun skips rows
 already written, and stops (between groups) once ``--cpu-budget`` CPU seconds are spent.
@@ -61,7 +61,7 @@ import numpy as np
 
 NORMAL = (1.5, 0.6)  # (deg, m): the label "correct"
 FAR_M = 120.0
-ROWS_DIR = Path("runs/trust")
+ROWS_DIR = Path("training/trust")
 CACHE_DIR = Path("runs/train_cache_hard")
 KITTI_ROOT = Path("../shared/data/kitti")
 MODEL_OUT = Path("src/umereg/weights/trust_outdoor.json")
@@ -568,11 +568,13 @@ SIGNS = {"logit_fitness": 1, "logit_fitness_reverse": 1, "logit_sharpness": 1, "
          "agreement": 1, "score_margin": 1, "log_icp_move_deg": -1, "log_icp_move_m": -1, "second_pass": -1}
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, lam: float, signs: list[int] | None = None
+def fit_logistic(X: np.ndarray, y: np.ndarray, lam: float, signs: list[int] | None = None, balanced: bool = False
                  ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     """L2-regularised logistic regression on standardised features (intercept unpenalised):
-    minimises sum_i logloss_i + lam/2 ||w||^2, each w_i >= 0 / <= 0 where ``signs`` says
-    +1 / -1 (0: free). Returns (w, b, mean, scale)."""
+    minimises sum_i c_i logloss_i + lam/2 ||w||^2, each w_i >= 0 / <= 0 where ``signs``
+    says +1 / -1 (0: free). ``balanced``: c_i = n / (2 n_class(i)), i.e. right and wrong
+    answers weigh the same in all (p_correct for even prior odds); else c_i = 1.
+    Returns (w, b, mean, scale)."""
     from scipy.optimize import minimize
 
     mean = X.mean(axis=0)
@@ -580,14 +582,20 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, lam: float, signs: list[int] | No
     scale[scale < 1e-9] = 1.0
     Z = (X - mean) / scale
     n, d = Z.shape
+    if balanced:
+        n1 = max(float(y.sum()), 1.0)
+        n0 = max(float(n - y.sum()), 1.0)
+        c = np.where(y == 1, n / (2 * n1), n / (2 * n0))
+    else:
+        c = np.ones(n)
 
     def f(theta):
         w, b = theta[:d], theta[d]
         z = Z @ w + b
         # log(1 + e^z) - y z, stably
-        loss = np.sum(np.logaddexp(0.0, z) - y * z) + 0.5 * lam * w @ w
+        loss = np.sum(c * (np.logaddexp(0.0, z) - y * z)) + 0.5 * lam * w @ w
         p = 1.0 / (1.0 + np.exp(-z))
-        g = np.concatenate([Z.T @ (p - y) + lam * w, [np.sum(p - y)]])
+        g = np.concatenate([Z.T @ (c * (p - y)) + lam * w, [np.sum(c * (p - y))]])
         return loss, g
 
     signs = list(signs) if signs is not None else [0] * d
@@ -602,7 +610,7 @@ def predict(X: np.ndarray, w: np.ndarray, b: float, mean: np.ndarray, scale: np.
 
 
 def cv_predict(X: np.ndarray, y: np.ndarray, groups: np.ndarray, lam: float, k: int = 5, seed: int = 0,
-               signs: list[int] | None = None) -> np.ndarray:
+               signs: list[int] | None = None, balanced: bool = False) -> np.ndarray:
     """Out-of-fold probabilities, folds by group (a world's pairs and negatives stay together)."""
     ug = np.unique(groups)
     rng = np.random.default_rng(seed)
@@ -613,7 +621,7 @@ def cv_predict(X: np.ndarray, y: np.ndarray, groups: np.ndarray, lam: float, k: 
         te = folds == i
         if not te.any():
             continue
-        w, b, m, s = fit_logistic(X[~te], y[~te], lam, signs)
+        w, b, m, s = fit_logistic(X[~te], y[~te], lam, signs, balanced)
         p[te] = predict(X[te], w, b, m, s)
     return p
 
@@ -676,7 +684,8 @@ def choose_thresholds(p: np.ndarray, y: np.ndarray, max_wrong: float = 0.01, max
     return {"ok": min(t_ok, 1.0), "fail": max(t_fail, 0.0)}
 
 
-def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, bins: int = 10) -> None:
+def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, bins: int = 10,
+                     thresholds: dict | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -694,14 +703,20 @@ def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path,
                 xs.append(p[m].mean())
                 ys.append(y[m].mean())
                 ns.append(m.sum())
-        ax.plot(xs, ys, marker=mk, lw=1.2, label=f"{name} (n={len(p)}, ECE {ece(p, y, bins):.3f})")
+        line, = ax.plot(xs, ys, lw=1.0, label=f"{name} (n={len(p)}, ECE {ece(p, y, bins):.3f})")
+        ax.scatter(xs, ys, s=[12 + 6 * n for n in ns], marker=mk, color=line.get_color(), alpha=0.8)
         axh.hist(p, bins=edges, histtype="step", lw=1.2, label=name)
-    ax.set_ylabel("share right (RRE <= 1.5 deg, RTE <= 0.6 m)")
+    for name, t in (thresholds or {}).items():
+        if isinstance(t, (int, float)):
+            for a in (ax, axh):
+                a.axvline(t, color="grey", lw=0.8, ls=":")
+            ax.text(t, 0.02, f" {name}", fontsize=7, color="grey", rotation=90, va="bottom", ha="right")
+    ax.set_ylabel("share right (1.5 deg, 0.6 m)")
+    ax.set_title(title + "\nmarker area ~ answers in the bin", fontsize=9)
     ax.set_xlim(0, 1)
     ax.set_ylim(-0.02, 1.02)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title(title, fontsize=9)
     axh.set_xlabel("p_correct (10 equal-width bins)")
     axh.set_ylabel("answers")
     axh.set_yscale("log")
@@ -712,12 +727,29 @@ def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path,
     plt.close(fig)
 
 
-def _metrics(p: np.ndarray, y: np.ndarray, thresholds: dict) -> dict:
+CURVE = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99)
+
+
+def _metrics(p: np.ndarray, y: np.ndarray, thresholds: dict, rows: list[dict] | None = None) -> dict:
     verdict = np.where(p >= thresholds["ok"], "ok", np.where(p < thresholds["fail"], "fail", "uncertain"))
-    return {"n": int(len(y)), "right": int(y.sum()), "wrong": int((1 - y).sum()), "auroc": auroc(p, y),
+    by_kind = {}
+    if rows is not None:
+        kinds = np.array([r["neg_type"] or ("pair_right" if r["correct"] else "pair_wrong") for r in rows])
+        for k in sorted(set(kinds)):
+            m = kinds == k
+            by_kind[k] = {"n": int(m.sum()), "p_min": float(p[m].min()), "p_median": float(np.median(p[m])),
+                          "p_max": float(p[m].max())}
+    wrong, right = p[y == 0], p[y == 1]
+    # post hoc, for information: the lowest threshold accepting no wrong answer of this set
+    t0 = float(wrong.max()) + 1e-9 if len(wrong) else 0.0
+    return {"by_kind": by_kind,
+            "curve": [{"t": t, "wrong_accepted": int((wrong >= t).sum()), "right_accepted": int((right >= t).sum())}
+                      for t in CURVE],
+            "post_hoc_zero_wrong": {"t": t0, "right_accepted_share": float((right >= t0).mean()) if len(right) else None},
+            **{"n": int(len(y)), "right": int(y.sum()), "wrong": int((1 - y).sum()), "auroc": auroc(p, y),
             "ece10": ece(p, y), "brier": float(np.mean((p - y) ** 2)), "at_ok": accepted(p, y, thresholds["ok"]),
             "verdicts": {v: {"right": int(((verdict == v) & (y == 1)).sum()), "wrong": int(((verdict == v) & (y == 0)).sum())}
-                         for v in ("ok", "uncertain", "fail")}}
+                         for v in ("ok", "uncertain", "fail")}}}
 
 
 def fit_command(args) -> dict:
@@ -732,19 +764,23 @@ def fit_command(args) -> dict:
     X, y = design(train, names)
     groups = np.array([str(r["meta"].get("world", r["meta"].get("world_src"))) for r in train])
     signs = [SIGNS.get(n, 0) for n in names] if not args.free_signs else None
+    balanced = not args.unbalanced
+    cw = np.where(y == 1, len(y) / (2 * y.sum()), len(y) / (2 * (len(y) - y.sum()))) if balanced else np.ones(len(y))
     lams = [0.01, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0]
     cv = {}
     for lam in lams:
-        pc = np.clip(cv_predict(X, y, groups, lam, signs=signs), 1e-6, 1 - 1e-6)
-        cv[lam] = float(-np.mean(y * np.log(pc) + (1 - y) * np.log(1 - pc)))
+        pc = np.clip(cv_predict(X, y, groups, lam, signs=signs, balanced=balanced), 1e-6, 1 - 1e-6)
+        cv[lam] = float(-np.mean(cw * (y * np.log(pc) + (1 - y) * np.log(1 - pc))))
     lam = args.lam if args.lam is not None else min(cv, key=cv.get)
-    p_cv = cv_predict(X, y, groups, lam, signs=signs)
-    w, b, mean, scale = fit_logistic(X, y, lam, signs)
+    p_cv = cv_predict(X, y, groups, lam, signs=signs, balanced=balanced)
+    w, b, mean, scale = fit_logistic(X, y, lam, signs, balanced)
     thresholds = choose_thresholds(p_cv, y)
     model = {
         "format": "umereg.trust/1", "preset": "outdoor", "model": "logistic regression on standardised features, L2, coefficient signs bounded (see signs)",
         "signs": [SIGNS.get(n, 0) for n in names] if signs else None,
         "label": "RRE <= 1.5 deg and RTE <= 0.6 m (negatives: always wrong)",
+        "prior": "even odds (right and wrong training answers weighted to equal totals)" if balanced else
+                 "the training mix's share of right answers",
         "features": list(names), "coef": [float(v) for v in w], "intercept": b,
         "mean": [float(v) for v in mean], "scale": [float(v) for v in scale],
         "thresholds": {**thresholds, "rule": "ok: p >= ok; fail: p < fail; else uncertain. ok = lowest threshold "
@@ -754,7 +790,7 @@ def fit_command(args) -> dict:
         "scales": {"max_correspondence": 0.2, "agree_rre_deg": 5.0, "agree_rte_m": 2.0},
     }
     TrustModel.from_dict(model)  # validate before writing
-    report = {"train_cv": _metrics(p_cv, y, thresholds), "lambda": lam, "cv_logloss": {str(k): v for k, v in cv.items()}}
+    report = {"train_cv": _metrics(p_cv, y, thresholds, train), "lambda": lam, "cv_logloss": {str(k): v for k, v in cv.items()}}
     sets = {"train (5-fold CV)": (p_cv, y)}
     tm = TrustModel.from_dict(model)
     for part in ("val_synth", "val_real"):
@@ -763,7 +799,7 @@ def fit_command(args) -> dict:
             continue
         pv = np.array([tm.probability(r["signals"], r["passes"]) for r in rows])
         yv = np.array([1.0 if r["correct"] else 0.0 for r in rows])
-        report[part] = _metrics(pv, yv, thresholds)
+        report[part] = _metrics(pv, yv, thresholds, rows)
         sets[{"val_synth": "held-out synthetic", "val_real": "real KITTI"}[part]] = (pv, yv)
     if len(sets) == 3:
         pa = np.concatenate([sets["held-out synthetic"][0], sets["real KITTI"][0]])
@@ -787,7 +823,7 @@ def fit_command(args) -> dict:
                           f"cached SEM points of {CACHE_DIR}, sem.method=voxel)",
                  "held_out": f"{rows_dir}/val_synth.jsonl (synthetic_v1 kitti/rotkitti/lokitti, worlds >= 1000), "
                              f"{rows_dir}/val_real.jsonl (real KITTI 00, pairs.txt)"},
-        "counts": counts, "lambda": lam,
+        "fitted_on": train_parts, "counts": counts, "lambda": lam,
         "train_cv": {k: report["train_cv"][k] for k in ("auroc", "ece10", "n")},
         "held_out": {part: {k: report[part][k] for k in ("auroc", "ece10", "n")} for part in ("val_synth", "val_real")
                      if part in report},
@@ -798,7 +834,8 @@ def fit_command(args) -> dict:
     out.write_text(json.dumps(model, indent=1) + "\n")
     (rows_dir / "report.json").write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
     if args.plot:
-        reliability_plot(sets, Path(args.plot), f"p_correct reliability (features: {len(names)}, lambda {lam:g})")
+        reliability_plot(sets, Path(args.plot), f"p_correct reliability (features: {len(names)}, lambda {lam:g})",
+                         thresholds={k: thresholds[k] for k in ("ok", "fail")})
     return report
 
 
@@ -820,7 +857,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="python -m umereg.training.trust_fit", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build", help="register pairs and append rows to runs/trust/<part>.jsonl")
+    b = sub.add_parser("build", help="register pairs and append rows to training/trust/<part>.jsonl")
     b.add_argument("--part", choices=PARTS, required=True)
     b.add_argument("--out", default=str(ROWS_DIR))
     b.add_argument("--seed", type=int, default=0)
@@ -835,6 +872,9 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--lam", type=float, default=None, help="L2 weight (default: by grouped 5-fold CV)")
     f.add_argument("--plot", default="docs/img/trust_reliability.png")
     f.add_argument("--free-signs", action="store_true", help="do not bound the coefficients' signs (SIGNS)")
+    f.add_argument("--unbalanced", action="store_true",
+                   help="weigh every row the same (default: right and wrong answers weigh the same in all, i.e. "
+                        "p_correct for even prior odds)")
     args = ap.parse_args(argv)
     args.argv = argv[1:]
     if args.cmd == "build":
