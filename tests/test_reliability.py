@@ -1219,7 +1219,12 @@ tgt = sample_scene(rng, n) if mode == "register" else None
 import umereg
 from umereg.config import preset
 from umereg.pipeline import Registrar
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+def _status(key):
+    return int(next(l for l in open("/proc/self/status") if l.startswith(key)).split()[1]) * 1024
+# the peak of the work below only: the input's generation peaks on its own (Linux: reset VmHWM)
+with open("/proc/self/clear_refs", "w") as fh:
+    fh.write("5")
+base = _status("VmRSS")
 t0, c0 = time.perf_counter(), time.process_time()
 if mode == "register":
     r = umereg.register(src, tgt)
@@ -1227,8 +1232,7 @@ if mode == "register":
 else:
     p = Registrar(preset("outdoor")).prepare(src)
     out = {"n_sem": len(p.points), "n_keypoints": len(p.keypoints)}
-out.update(wall=time.perf_counter() - t0, cpu=time.process_time() - c0, base=base,
-           peak=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
+out.update(wall=time.perf_counter() - t0, cpu=time.process_time() - c0, base=base, peak=_status("VmHWM"))
 print(json.dumps(out))
 """
 

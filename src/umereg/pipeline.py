@@ -10,10 +10,16 @@ Every random draw comes from a generator seeded by ``(config.seed, stage)``, so 
 preparation does not depend on which pair it is in, and a pair's result does not depend
 on whether its clouds were prepared beforehand.
 
+A pair runs in one or two passes (``keypoints.first_pass``): few keypoints and hypotheses
+first, all of them only when the first pass's best hypotheses disagree. The result's
+``p_correct`` / ``verdict`` come from ``umereg.trust`` on the signals of the chosen answer.
+
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean
 of its SEM points; every later stage works in those local frames, and the final transform
 is composed back, T_target_source = T(c_t) T_local T(-c_s). Coordinates 10^6 m from the
-origin (UTM) therefore lose nothing.
+origin (UTM) therefore lose no precision; the SEM's voxel grid is anchored at the input's
+origin, though, so an offset that is not a multiple of rho changes which voxels it keeps
+(results then agree to ICP precision, ~1e-4 rad / 2 mm, not bit for bit).
 
 Nothing here reads ground truth or semantic labels.
 """
@@ -307,17 +313,20 @@ class Registrar:
                 t0 = time.perf_counter()
                 return self._color(eq[i][0], eq[i][1], colorings[i]), time.perf_counter() - t0
 
-            c0 = time.process_time()
+            if timers[0].progress is not None:
+                timers[0].progress("coloring")
+            c0, w0 = time.process_time(), time.perf_counter()
             with _torch_threads(1), ThreadPoolExecutor(2) as pool:
                 results = list(pool.map(work, range(2)))
-            cpu = time.process_time() - c0  # process-wide: split between the clouds by wall share
+            # the two ran at once: split the stage's wall and (process-wide) CPU seconds between
+            # the clouds by their own wall share, so the stage times still add up to the total
+            cpu, wall = time.process_time() - c0, time.perf_counter() - w0
             feats = [r[0] for r in results]
             walls = [r[1] for r in results]
             for t, w in zip(timers, walls):
-                if t.progress is not None:
-                    t.progress("coloring")
-                t.timings["coloring"] = t.timings.get("coloring", 0.0) + w
-                t.cpu_times["coloring"] = t.cpu_times.get("coloring", 0.0) + cpu * w / max(sum(walls), 1e-12)
+                share = w / max(sum(walls), 1e-12)
+                t.timings["coloring"] = t.timings.get("coloring", 0.0) + wall * share
+                t.cpu_times["coloring"] = t.cpu_times.get("coloring", 0.0) + cpu * share
         return [self._finish(raw, name, local, origin, f, col, t)
                 for raw, name, (local, origin), f, col, t in zip(raws, names, eq, feats, colorings, timers)]
 

@@ -76,6 +76,43 @@ def limit_fov(points: np.ndarray, fov_deg: float, centre_deg: float = 0.0) -> np
     return points[np.abs(az) <= fov_deg / 2.0]
 
 
+def pair_poses(world: World, world_seed: int, mount_height: float, distance_m: float, yaw_deg: float, seed: int,
+               source_tilt_deg: tuple[float, float] = (0.0, 0.0),
+               target_tilt_deg: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The two sensor poses of :func:`simulate_pair` (``T_world_source``, ``T_world_target``,
+    tilted mounts included) without ray casting: the same seeded search on the roads."""
+    rng = np.random.default_rng([int(seed), int(world_seed), 0x9A12])
+    dyaw = math.radians(yaw_deg)
+
+    best = None  # (score, src_xy, src_yaw, tgt_xy, tgt_yaw)
+    for _ in range(60):
+        src = _lane_pose(world, rng)
+        if src is None:
+            continue
+        sxy, syaw = src
+        ang = rng.uniform(0, 2 * math.pi, 72)
+        cand = sxy[None] + distance_m * np.stack([np.cos(ang), np.sin(ang)], 1)
+        tyaw = syaw + dyaw + rng.normal(0.0, math.radians(1.5), len(cand))
+        d, u, hw, junc = road_frame(world, cand)
+        lo = np.array([lane_offset(h) for h in hw])
+        on_road = d < lo + 0.3  # in a driving lane, clear of the parked cars
+        road_yaw = np.arctan2(u[:, 1], u[:, 0])
+        diff = np.abs((tyaw - road_yaw + math.pi / 2) % math.pi - math.pi / 2)  # heading vs road axis
+        score = np.where(on_road, 0.0, 10.0 + d) + np.where(junc, 0.0, np.degrees(diff) / 10.0)
+        k = int(np.argmin(score + rng.random(len(cand)) * 1e-3))
+        if best is None or score[k] < best[0]:
+            best = (float(score[k]), sxy, syaw, cand[k], float(tyaw[k]))
+        if score[k] < 1.5:  # on the road, heading within 15 deg of the road (or in a junction)
+            break
+    _, sxy, syaw, txy, tyaw = best
+    for name, tilt in (("source_tilt_deg", source_tilt_deg), ("target_tilt_deg", target_tilt_deg)):
+        if len(tilt) != 2 or not all(math.isfinite(float(v)) and abs(float(v)) <= 45.0 for v in tilt):
+            raise InputError(f"{name} must be (roll, pitch) in [-45, 45] degrees, got {tilt!r}")
+    T_s = pose_on_ground(world, float(sxy[0]), float(sxy[1]), syaw, mount_height) @ mount_tilt_T(*source_tilt_deg)
+    T_t = pose_on_ground(world, float(txy[0]), float(txy[1]), tyaw, mount_height) @ mount_tilt_T(*target_tilt_deg)
+    return T_s, T_t
+
+
 def simulate_pair(world_seed: int = 0, sensor: str = "hdl64", distance_m: float = 5.0, yaw_deg: float = 0.0,
                   seed: int = 0, source_tilt_deg: tuple[float, float] = (0.0, 0.0),
                   target_tilt_deg: tuple[float, float] = (0.0, 0.0)):
@@ -105,35 +142,8 @@ def simulate_pair(world_seed: int = 0, sensor: str = "hdl64", distance_m: float 
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise InputError(f"{name} must be a non-negative integer, got {v!r}")
     world = cached_world(int(world_seed))
-    rng = np.random.default_rng([int(seed), int(world_seed), 0x9A12])
-    dyaw = math.radians(yaw_deg)
-
-    best = None  # (score, src_xy, src_yaw, tgt_xy, tgt_yaw)
-    for _ in range(60):
-        src = _lane_pose(world, rng)
-        if src is None:
-            continue
-        sxy, syaw = src
-        ang = rng.uniform(0, 2 * math.pi, 72)
-        cand = sxy[None] + distance_m * np.stack([np.cos(ang), np.sin(ang)], 1)
-        tyaw = syaw + dyaw + rng.normal(0.0, math.radians(1.5), len(cand))
-        d, u, hw, junc = road_frame(world, cand)
-        lo = np.array([lane_offset(h) for h in hw])
-        on_road = d < lo + 0.3  # in a driving lane, clear of the parked cars
-        road_yaw = np.arctan2(u[:, 1], u[:, 0])
-        diff = np.abs((tyaw - road_yaw + math.pi / 2) % math.pi - math.pi / 2)  # heading vs road axis
-        score = np.where(on_road, 0.0, 10.0 + d) + np.where(junc, 0.0, np.degrees(diff) / 10.0)
-        k = int(np.argmin(score + rng.random(len(cand)) * 1e-3))
-        if best is None or score[k] < best[0]:
-            best = (float(score[k]), sxy, syaw, cand[k], float(tyaw[k]))
-        if score[k] < 1.5:  # on the road, heading within 15 deg of the road (or in a junction)
-            break
-    _, sxy, syaw, txy, tyaw = best
-    for name, tilt in (("source_tilt_deg", source_tilt_deg), ("target_tilt_deg", target_tilt_deg)):
-        if len(tilt) != 2 or not all(math.isfinite(float(v)) and abs(float(v)) <= 45.0 for v in tilt):
-            raise InputError(f"{name} must be (roll, pitch) in [-45, 45] degrees, got {tilt!r}")
-    T_s = pose_on_ground(world, float(sxy[0]), float(sxy[1]), syaw, spec.mount_height) @ mount_tilt_T(*source_tilt_deg)
-    T_t = pose_on_ground(world, float(txy[0]), float(txy[1]), tyaw, spec.mount_height) @ mount_tilt_T(*target_tilt_deg)
+    T_s, T_t = pair_poses(world, int(world_seed), spec.mount_height, distance_m, yaw_deg, int(seed),
+                          source_tilt_deg, target_tilt_deg)
     source = scan(world, T_s, spec, np.random.default_rng([int(seed), int(world_seed), 1]))
     target = scan(world, T_t, spec, np.random.default_rng([int(seed), int(world_seed), 2]))
     T_ts = np.linalg.inv(T_t) @ T_s

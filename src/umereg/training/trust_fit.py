@@ -177,40 +177,14 @@ def sim_world_poses(spec: dict) -> tuple[np.ndarray, np.ndarray]:
     cached clouds (tilted mount and training yaw included): the pose search of
     ``umereg.sim.simulate_pair`` replayed with its own random stream, without ray casting."""
     from umereg.geometry import invert_T, make_T, rotation_z
-    from umereg.sim.pairs import _lane_pose, lane_offset, mount_tilt_T, road_frame
+    from umereg.sim.pairs import pair_poses
     from umereg.sim.sensors import get_sensor
-    from umereg.sim.trajectory import pose_on_ground
     from umereg.sim.world import cached_world
 
-    world_seed, seed = int(spec["world_seed"]), int(spec["sim_seed"])
-    distance_m, yaw_deg = float(spec["distance_m"]), float(spec["heading_deg"])
-    world = cached_world(world_seed)
-    rng = np.random.default_rng([seed, world_seed, 0x9A12])
-    dyaw = math.radians(yaw_deg)
-    best = None
-    for _ in range(60):
-        src = _lane_pose(world, rng)
-        if src is None:
-            continue
-        sxy, syaw = src
-        ang = rng.uniform(0, 2 * math.pi, 72)
-        cand = sxy[None] + distance_m * np.stack([np.cos(ang), np.sin(ang)], 1)
-        tyaw = syaw + dyaw + rng.normal(0.0, math.radians(1.5), len(cand))
-        d, u, hw, junc = road_frame(world, cand)
-        lo = np.array([lane_offset(h) for h in hw])
-        on_road = d < lo + 0.3
-        road_yaw = np.arctan2(u[:, 1], u[:, 0])
-        diff = np.abs((tyaw - road_yaw + math.pi / 2) % math.pi - math.pi / 2)
-        score = np.where(on_road, 0.0, 10.0 + d) + np.where(junc, 0.0, np.degrees(diff) / 10.0)
-        k = int(np.argmin(score + rng.random(len(cand)) * 1e-3))
-        if best is None or score[k] < best[0]:
-            best = (float(score[k]), sxy, syaw, cand[k], float(tyaw[k]))
-        if score[k] < 1.5:
-            break
-    _, sxy, syaw, txy, tyaw = best
-    h = get_sensor(spec["sensor"]).mount_height
-    T_s = pose_on_ground(world, float(sxy[0]), float(sxy[1]), syaw, h) @ mount_tilt_T(*spec.get("tilt_src", (0, 0)))
-    T_t = pose_on_ground(world, float(txy[0]), float(txy[1]), tyaw, h) @ mount_tilt_T(*spec.get("tilt_tgt", (0, 0)))
+    world_seed = int(spec["world_seed"])
+    T_s, T_t = pair_poses(cached_world(world_seed), world_seed, get_sensor(spec["sensor"]).mount_height,
+                          float(spec["distance_m"]), float(spec["heading_deg"]), int(spec["sim_seed"]),
+                          tuple(spec.get("tilt_src", (0, 0))), tuple(spec.get("tilt_tgt", (0, 0))))
     Y_s = make_T(rotation_z(float(spec["yaw_src"])), np.zeros(3))
     Y_t = make_T(rotation_z(float(spec["yaw_tgt"])), np.zeros(3))
     return T_s @ invert_T(Y_s), T_t @ invert_T(Y_t)
