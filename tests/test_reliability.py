@@ -1478,3 +1478,56 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ====================================================== 5. interrupts
+
+_INTERRUPT_SCRIPT = r"""
+import sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from umereg.benchmarks.methods import register_method
+from umereg.benchmarks.runner import run_benchmark
+from test_benchmarks import _toy_pairs, centroid_method
+
+def slow_method(source, target, options):
+    time.sleep(float(sys.argv[3]))
+    return centroid_method(source, target, options)
+
+register_method("slow-centroid", slow_method)
+run_benchmark(_toy_pairs(4), "slow-centroid", sys.argv[2], progress=False, plots=False)
+print("finished")
+"""
+
+
+def test_ctrl_c_during_bench_leaves_a_resumable_run(tmp_path):
+    """SIGINT while `bench` is between pairs and inside one: the results file holds whole
+    records only, and the rerun registers each remaining pair once."""
+    import json
+    import signal
+    import subprocess
+    import time
+
+    script = tmp_path / "run.py"
+    script.write_text(_INTERRUPT_SCRIPT)
+    out = tmp_path / "run"
+    tests_dir = str(Path(__file__).parent)
+    proc = subprocess.Popen([sys.executable, str(script), tests_dir, str(out), "1.0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    results = out / "results.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (results.is_file() and results.read_text().count("\n") >= 1):
+        time.sleep(0.05)
+    time.sleep(0.3)  # now inside the next pair's (sleeping) registration
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "finished" not in err
+    lines = results.read_text().splitlines()
+    assert 1 <= len(lines) < 4
+    first = [json.loads(x)["id"] for x in lines]  # every line is a whole record
+    # resume: the remaining pairs once each, the finished ones not again
+    done = subprocess.run([sys.executable, str(script), tests_dir, str(out), "0"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    ids = [json.loads(x)["id"] for x in results.read_text().splitlines()]
+    assert sorted(ids) == ["toy0", "toy1", "toy2", "toy3"] and ids[: len(first)] == first

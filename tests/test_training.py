@@ -254,3 +254,33 @@ def test_tilted_and_limited_fov_specs_are_deterministic_and_keep_old_keys():
     pts = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.7, -0.7, 0.0]])
     assert len(limit_fov(pts, 100.0)) == 2 and len(limit_fov(pts, 360.0)) == 4
     assert np.allclose(limit_fov(pts, 10.0, centre_deg=180.0), [[-1.0, 0.0, 0.0]])
+
+
+def test_sigterm_during_train_leaves_a_resumable_checkpoint(tmp_path):
+    """`kill PID` (SIGTERM, what nohup'd runs get) mid-run: a checkpoint and a clean log;
+    --resume continues to the end."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = _config(tmp_path, steps=500, checkpoint_every=1000, **{"loss.use_ume_losses": False})
+    cfg_file = tmp_path / "cfg.json"
+    cfg.save(cfg_file)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "umereg", "train", "--config", str(cfg_file), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "log.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (log.is_file() and log.read_text().count('"train"') >= 2):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert "interrupted" in stdout + stderr, stdout + stderr
+    ck = torch.load(out / "last.pt", weights_only=False)
+    steps = [json.loads(x)["step"] for x in log.read_text().splitlines()]  # whole records only
+    assert 2 <= ck["step"] < 500 and max(steps) <= ck["step"]
+    res = subprocess.run(cmd + ["--resume", "--set", f"steps={ck['step'] + 2}"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == ck["step"] + 2

@@ -91,7 +91,8 @@ def run_demo(
     console.print(table)
     console.print(
         f"{'[green]registered[/]' if ok else '[red]failed[/]'} at normal precision (1.5 deg, 0.6 m); "
-        f"confidence {result.confidence:.2f}, {result.n_hypotheses} hypotheses, {result.timings['total']:.1f} s "
+        f"p_correct {result.p_correct:.3f} (verdict {result.verdict}), confidence {result.confidence:.2f}, "
+        f"{result.n_hypotheses} hypotheses in {result.info.get('passes', 1)} pass(es), {result.timings['total']:.1f} s "
         f"({', '.join(f'{k} {v:.2f}' for k, v in result.timings.items() if k != 'total')})",
         highlight=False,
     )
