@@ -34,7 +34,7 @@ def run_option(cfg, steps: int, overrides: dict, log=print) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(c, Path(tmp) / "run", progress=False, log_fn=lambda m: None, background=False)
         tr._t_session = time.time()
-        recs, cpu = [], []
+        recs = []
         while tr.step < steps:
             c0 = time.process_time()
             rec = tr.train_step()
