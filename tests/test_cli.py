@@ -96,3 +96,14 @@ def test_bad_options(ply_pair, tmp_path):
     assert r.returncode != 0 and "not found" in r.stderr and "Traceback" not in r.stderr
     r = run_cli("register", src, tgt, "--set", "no_such_option=3")
     assert r.returncode != 0 and "unknown option" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_result_json_is_strict_even_with_nan_fields():
+    import json
+
+    from umereg.result import RegistrationResult
+
+    r = RegistrationResult(np.eye(4), np.eye(4), 1.0, 0.5, 10,
+                           info={"signals": {"inlier_rmse": float("nan"), "fitness@0.2": np.float32(0.0)}})
+    d = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+    assert d["fitness"] is None and d["p_correct"] is None and d["info"]["signals"]["inlier_rmse"] is None

@@ -69,14 +69,14 @@ class RegistrationResult:
         return {
             "transform": np.asarray(self.T_target_source, dtype=float).tolist(),
             "transform_coarse": np.asarray(self.T_target_source_coarse, dtype=float).tolist(),
-            "score": float(self.score),
-            "confidence": float(self.confidence),
-            "fitness": float(self.fitness),
+            "score": _json_float(self.score),
+            "confidence": _json_float(self.confidence),
+            "fitness": _json_float(self.fitness),
             "p_correct": _json_float(self.p_correct),
             "verdict": str(self.verdict),
             "n_hypotheses": int(self.n_hypotheses),
-            "timings": {k: float(v) for k, v in self.timings.items()},
-            "info": self.info,
+            "timings": {k: _json_float(v) for k, v in self.timings.items()},
+            "info": _json_safe(self.info),
         }
 
 
@@ -84,3 +84,18 @@ def _json_float(v: float) -> float | None:
     """A float for JSON: NaN becomes null (strict JSON has no NaN)."""
     v = float(v)
     return v if v == v else None
+
+
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with every NaN / Inf float made null, numpy scalars made Python ones (so
+    ``json.dumps`` writes strict JSON: the signals hold NaN when a stage had nothing)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
