@@ -182,16 +182,19 @@ class FPFHParams:
         }
 
 
-def _fpfh_resolve(options: dict[str, Any]) -> dict[str, Any]:
+def _resolve_params(method: str, defaults: dict[str, dict], params_cls, options: dict[str, Any],
+                    ignore: frozenset = frozenset()) -> dict[str, Any]:
+    """A baseline's options: its preset's defaults, the user's overrides (known fields only),
+    the seed; validated by ``params_cls(...).resolved()``."""
     preset = options.get("preset") or "outdoor"
-    if preset not in FPFH_DEFAULTS:
-        raise InputError(f"fpfh-ransac: unknown preset {preset!r}; choose one of {', '.join(FPFH_DEFAULTS)}")
-    params = dict(FPFH_DEFAULTS[preset])
+    if preset not in defaults:
+        raise InputError(f"{method}: unknown preset {preset!r}; choose one of {', '.join(defaults)}")
+    params = dict(defaults[preset])
     over = dict(options.get("overrides") or {})
-    known = set(FPFHParams.__dataclass_fields__) - {"extra"}
+    known = set(params_cls.__dataclass_fields__) - set(ignore)
     bad = [k for k in over if k not in known]
     if bad:
-        raise InputError(f"fpfh-ransac: unknown option(s) {bad}; known: {', '.join(sorted(known))}")
+        raise InputError(f"{method}: unknown option(s) {bad}; known: {', '.join(sorted(known))}")
     params.update(over)
     if "seed" in options and options["seed"] is not None:
         params["seed"] = int(options["seed"])
@@ -200,9 +203,13 @@ def _fpfh_resolve(options: dict[str, Any]) -> dict[str, Any]:
     if isinstance(params.get("icp_distances"), (int, float)):
         params["icp_distances"] = (float(params["icp_distances"]),)
     try:
-        return {"preset": preset, **FPFHParams(**params).resolved()}
+        return {"preset": preset, **params_cls(**params).resolved()}
     except (TypeError, ValueError) as exc:
-        raise InputError(f"fpfh-ransac: bad option ({exc})") from None
+        raise InputError(f"{method}: bad option ({exc})") from None
+
+
+def _fpfh_resolve(options: dict[str, Any]) -> dict[str, Any]:
+    return _resolve_params("fpfh-ransac", FPFH_DEFAULTS, FPFHParams, options, ignore=frozenset({"extra"}))
 
 
 def _open3d():
@@ -358,26 +365,7 @@ class KissParams:
 
 
 def _kiss_resolve(options: dict[str, Any]) -> dict[str, Any]:
-    preset = options.get("preset") or "outdoor"
-    if preset not in KISS_DEFAULTS:
-        raise InputError(f"kiss-matcher: unknown preset {preset!r}; choose one of {', '.join(KISS_DEFAULTS)}")
-    params = dict(KISS_DEFAULTS[preset])
-    over = dict(options.get("overrides") or {})
-    known = set(KissParams.__dataclass_fields__)
-    bad = [k for k in over if k not in known]
-    if bad:
-        raise InputError(f"kiss-matcher: unknown option(s) {bad}; known: {', '.join(sorted(known))}")
-    params.update(over)
-    if "seed" in options and options["seed"] is not None:
-        params["seed"] = int(options["seed"])
-    if params.get("inlier_ratio") is None:
-        params["inlier_ratio"] = preset == "indoor"
-    if isinstance(params.get("icp_distances"), (int, float)):
-        params["icp_distances"] = (float(params["icp_distances"]),)
-    try:
-        return {"preset": preset, **KissParams(**params).resolved()}
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"kiss-matcher: bad option ({exc})") from None
+    return _resolve_params("kiss-matcher", KISS_DEFAULTS, KissParams, options)
 
 
 def _kiss_matcher():
