@@ -46,7 +46,7 @@ from umereg.estimation import rtume
 from umereg.geometry import make_T, translation_T
 from umereg.inputs import as_points
 from umereg.matching import match
-from umereg.refinement import IcpCloud, alignment_stats, fitness_prepared, prepare_icp, refine_prepared
+from umereg.refinement import IcpCloud, alignment_stats, prepare_icp, refine_prepared
 from umereg.result import RegistrationResult
 from umereg.trust import assess
 from umereg.selection import (
@@ -163,8 +163,7 @@ class PreparedCloud:
         self.keypoint_rank = np.zeros(0, np.int64)  # position of each (valid) keypoint in the draw
         self.descriptors = np.zeros((0, features.shape[1], 4))
         self.projections = np.zeros((0, features.shape[1] * (features.shape[1] + 1) // 2), np.float32)
-        self._selection_source: SelectionSource | None = None
-        self._selection_target: SelectionTarget | None = None
+        self._selection: dict[str, SelectionSource | SelectionTarget] = {}
         self._lock = threading.RLock()
 
     @property
@@ -210,28 +209,22 @@ class PreparedCloud:
             view._drawn = self._drawn[:n]
             view.n_described = n
             view.config = self.config.with_overrides(**{"keypoints.n_keypoints": n})
-            view._parent = getattr(self, "_parent", self)
         return view
 
     def selection_source(self) -> SelectionSource:
-        parent = getattr(self, "_parent", None)
-        if parent is not None:
-            return parent.selection_source()
-        with self._lock:
-            if self._selection_source is None:
-                rng = np.random.default_rng([self.config.seed, _SEL_SOURCE])
-                self._selection_source = prepare_selection_source(self.points, self.features, self.config.selection, rng)
-            return self._selection_source
+        return self._selection_side("source", prepare_selection_source, _SEL_SOURCE)
 
     def selection_target(self) -> SelectionTarget:
-        parent = getattr(self, "_parent", None)
-        if parent is not None:
-            return parent.selection_target()
+        return self._selection_side("target", prepare_selection_target, _SEL_TARGET)
+
+    def _selection_side(self, role: str, prepare, tag: int):
+        # built on first use; the dict (and the lock) are shared with every with_keypoints view
         with self._lock:
-            if self._selection_target is None:
-                rng = np.random.default_rng([self.config.seed, _SEL_TARGET])
-                self._selection_target = prepare_selection_target(self.points, self.features, self.config.selection, rng)
-            return self._selection_target
+            side = self._selection.get(role)
+            if side is None:
+                rng = np.random.default_rng([self.config.seed, tag])
+                side = self._selection[role] = prepare(self.points, self.features, self.config.selection, rng)
+            return side
 
 
 # stream tags of the per-cloud and per-pair random generators (all derived from config.seed)
@@ -425,8 +418,8 @@ class Registrar:
             if not passes or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence:
                 n = cfg.keypoints.n_keypoints
                 with timer.stage("descriptors"):
-                    s_full, t_full = src.with_keypoints(min(n, src.n_keypoints_drawn)), \
-                        tgt.with_keypoints(min(n, tgt.n_keypoints_drawn))
+                    s_full = src.with_keypoints(min(n, src.n_keypoints_drawn))
+                    t_full = tgt.with_keypoints(min(n, tgt.n_keypoints_drawn))
                 if len(s_full.keypoints) < 1 or len(t_full.keypoints) < 1:
                     raise DegenerateInputError(
                         f"no keypoint has a usable descriptor (valid: source {len(s_full.keypoints)}, target "
@@ -438,8 +431,8 @@ class Registrar:
             info["n_keypoints"] = p["n_keypoints"]
             with timer.stage("refinement"):
                 T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
-                fit = fitness_prepared(src.icp, tgt.icp, T_local, cfg.refinement.max_correspondence, n_threads)
                 info["signals"] = _signals(p, T_local, src, tgt, cfg, n_threads)
+                fit = info["signals"][f"fitness@{cfg.refinement.max_correspondence:g}"]
                 p_correct, verdict = assess(info["signals"], info["passes"], cfg)
 
         compose = lambda T: translation_T(tgt.origin) @ T @ translation_T(-src.origin)  # noqa: E731

@@ -6,7 +6,7 @@ wider stages (1.5 m, then 0.6 m) run first, so that a hypothesis a few degrees /
 off still converges; ``coarse_correspondences=()`` gives the reference's single stage.
 
 Each cloud is voxelised and gets its kd-tree once (:func:`prepare_icp`); every stage, the
-fitness and every pair the cloud takes part in reuse them.
+alignment statistics and every pair the cloud takes part in reuse them.
 """
 
 from __future__ import annotations
@@ -67,14 +67,6 @@ def refine_prepared(
     return T
 
 
-def fitness_prepared(source: IcpCloud, target: IcpCloud, T_target_source: np.ndarray, max_distance: float,
-                     n_threads: int = 1) -> float:
-    """Share of the voxelised source points with a target point within ``max_distance`` after T."""
-    moved = np.ascontiguousarray(transform_points(T_target_source, source.points), dtype=np.float64)
-    _, sq = target.tree.batch_nearest_neighbor_search(moved, num_threads=max(1, n_threads))
-    return float(np.mean(np.sqrt(np.asarray(sq)) <= max_distance))
-
-
 def alignment_stats(source: IcpCloud, target: IcpCloud, T_target_source: np.ndarray, radii: tuple[float, ...],
                     n_threads: int = 1) -> dict[str, float]:
     """How well the voxelised source lies on the target after T: the share of its points
@@ -87,25 +79,3 @@ def alignment_stats(source: IcpCloud, target: IcpCloud, T_target_source: np.ndar
     inl = d[d <= min(radii)]
     out["inlier_rmse"] = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("nan")
     return out
-
-
-def refine(
-    source_points: np.ndarray,
-    target_points: np.ndarray,
-    T_target_source_init: np.ndarray,
-    config: RefinementConfig,
-    n_threads: int = 1,
-) -> np.ndarray:
-    """Refined 4x4 ``T_target_source`` of two raw clouds (prepares both, then refines)."""
-    if config.method == "none":
-        return np.asarray(T_target_source_init, dtype=np.float64).copy()
-    return refine_prepared(prepare_icp(source_points, config.voxel_size, n_threads),
-                           prepare_icp(target_points, config.voxel_size, n_threads),
-                           T_target_source_init, config, n_threads)
-
-
-def fitness(source_points: np.ndarray, target_points: np.ndarray, T_target_source: np.ndarray, voxel: float,
-            max_distance: float) -> float:
-    """Share of voxelised source points with a target point within ``max_distance`` after T."""
-    return fitness_prepared(prepare_icp(source_points, voxel), prepare_icp(target_points, voxel), T_target_source,
-                            max_distance)

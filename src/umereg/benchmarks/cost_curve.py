@@ -78,18 +78,18 @@ def main(argv: list[str] | None = None) -> int:
             for f in (src, tgt):
                 if f not in scans:
                     scans[f] = read_points(a.root / f"sequences/{seq}/velodyne/{f}.bin")
+            # the lazily built selection sides are made here and counted as preparation (a
+            # target shared by several problems is charged in full to each, like the rest)
             if tgt not in targets:
                 targets[tgt] = prep_reg.prepare(scans[tgt], tgt, role="target")
+                c0 = time.process_time()
+                targets[tgt].selection_target()
+                sel_target_cpu[tgt] = time.process_time() - c0
             source = prep_reg.prepare(transform_points(R_yaw, scans[src]), src, role="source")
             target = targets[tgt]
-            # build the lazily made selection sides now, and count them as preparation
             c0 = time.process_time()
             source.selection_source()
-            sel_cpu = time.process_time() - c0
-            c0 = time.process_time()
-            target.selection_target()
-            sel_cpu += time.process_time() - c0 if tgt not in sel_target_cpu else sel_target_cpu[tgt]
-            sel_target_cpu.setdefault(tgt, time.process_time() - c0)
+            sel_cpu = time.process_time() - c0 + sel_target_cpu[tgt]
             for s in settings:
                 r = regs[s].register(source.with_keypoints(s[0]), target.with_keypoints(s[0]))
                 rre, rte = registration_errors(r.T_target_source, T)

@@ -246,29 +246,34 @@ class Trainer:
         os.replace(tmp, d / "log.jsonl")
         self.cfg.save(d / "config.json")
 
-    def _resume_source(self) -> Path:
-        """last.pt, or the committed compact state when it is newer or last.pt is absent
-        (a fresh machine: the run continues from what the repository holds)."""
+    def _resume_source(self) -> tuple[Path, Any]:
+        """``(path, loaded checkpoint)``: last.pt, or the committed compact state when it is
+        newer or last.pt is absent (a fresh machine: the run continues from what the
+        repository holds). Each file is read once."""
         state = self.state_dir / "state.pt" if self.state_dir is not None else None
-        if not self.ckpt_path.is_file():
-            if state is not None and state.is_file():
-                return state
+        have_state = state is not None and state.is_file()
+        if not self.ckpt_path.is_file() and not have_state:
             where = f" or {state}" if state is not None else ""
             raise InputError(f"--resume: no checkpoint {self.ckpt_path}{where}")
-        if state is not None and state.is_file():
-            with contextlib.suppress(Exception):
-                s_step = int(torch.load(state, map_location="cpu", weights_only=False)["step"])
-                c_step = int(torch.load(self.ckpt_path, map_location="cpu", weights_only=False)["step"])
-                if s_step > c_step:
-                    return state
-        return self.ckpt_path
+
+        def read(path: Path) -> Any:
+            try:
+                return torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as exc:  # noqa: BLE001
+                raise InputError(f"cannot read checkpoint {path}: {exc}") from None
+
+        if not self.ckpt_path.is_file():
+            return state, read(state)
+        ck = read(self.ckpt_path)
+        if have_state:
+            with contextlib.suppress(InputError, KeyError, TypeError, ValueError):
+                st = read(state)
+                if int(st["step"]) > int(ck["step"]):
+                    return state, st
+        return self.ckpt_path, ck
 
     def _load_checkpoint(self) -> None:
-        path = self._resume_source()
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # noqa: BLE001
-            raise InputError(f"cannot read checkpoint {path}: {exc}") from None
+        path, ck = self._resume_source()
         if not isinstance(ck, dict) or ck.get("format") not in (CKPT_FORMAT, STATE_FORMAT):
             raise InputError(f"{path} is not a umereg training checkpoint")
         if ck["format"] == STATE_FORMAT:
