@@ -246,6 +246,15 @@ class KDTree:
         self.n_threads = n_threads or nb.config.NUMBA_NUM_THREADS
         self._tree = napf.KDT(self.points, metric=2, nthread=self.n_threads)
 
+    # napf's tree cannot be pickled: send the points, rebuild the tree on arrival (batch
+    # engines pass prepared clouds between processes)
+    def __getstate__(self) -> dict:
+        return {"points": self.points, "n_threads": self.n_threads}
+
+    def __setstate__(self, state: dict) -> None:
+        self.points, self.n_threads = state["points"], state["n_threads"]
+        self._tree = napf.KDT(self.points, metric=2, nthread=self.n_threads)
+
     def knn(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """k nearest neighbours: ``(distances (Q, k) float64 in metres, indices (Q, k) int64)``."""
         q = np.ascontiguousarray(queries, dtype=np.float64)

@@ -166,6 +166,18 @@ class PreparedCloud:
         self._selection: dict[str, SelectionSource | SelectionTarget] = {}
         self._lock = threading.RLock()
 
+    def __getstate__(self) -> dict:
+        # picklable (process pools, Ray's object store); the lock is per process
+        with self._lock:
+            state = self.__dict__.copy()
+            state["_selection"] = dict(self._selection)
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
     @property
     def n_keypoints_drawn(self) -> int:
         return len(self._drawn)

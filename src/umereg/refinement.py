@@ -28,6 +28,15 @@ class IcpCloud:
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
 
+    # small_gicp's objects cannot be pickled: send the points, re-index them on arrival
+    def __getstate__(self) -> dict:
+        return {"points": self.points}
+
+    def __setstate__(self, state: dict) -> None:
+        self.points = state["points"]
+        self.cloud = small_gicp.PointCloud(self.points)
+        self.tree = small_gicp.KdTree(self.cloud, num_threads=1)
+
 
 def prepare_icp(points: np.ndarray, voxel_size: float, n_threads: int = 1) -> IcpCloud:
     """Voxelise ``points`` at ``voxel_size`` (first point per voxel) and index them."""

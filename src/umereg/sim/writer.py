@@ -102,11 +102,14 @@ _BIN_RE = re.compile(r"^[0-9]{6}\.bin$")
 
 
 def simulate_sequence(out_dir, *, frames: int, sensor: str = "hdl64", world_seed: int = 0, seed: int = 0,
-                      sequence: str = "00", progress: bool = True) -> Path:
+                      sequence: str = "00", progress: bool = True, step: float | None = None) -> Path:
     """Simulate ``frames`` scans driving through world ``world_seed`` and write them in the
     KITTI odometry layout under ``out_dir``. Returns ``out_dir/sequences/<sequence>``.
 
-    Deterministic: the same (world_seed, seed, sensor, frames) gives bit-identical files.
+    ``step`` (metres between poses on straight road, see ``generate_trajectory``) is drawn
+    per seed when None (KITTI-like ~1 m); when given it is also recorded in ``sim.json``.
+
+    Deterministic: the same (world_seed, seed, sensor, frames, step) gives bit-identical files.
     Existing ``NNNNNN.bin`` files of the sequence beyond ``frames`` are removed so the
     folder always matches its poses file.
     """
@@ -118,6 +121,8 @@ def simulate_sequence(out_dir, *, frames: int, sensor: str = "hdl64", world_seed
     for name, v in (("world_seed", world_seed), ("seed", seed)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
             raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+    if step is not None and (isinstance(step, bool) or not isinstance(step, (int, float, np.integer, np.floating))):
+        raise InputError(f"step must be a number of metres or None, got {step!r}")
     sequence = str(sequence)
     if not _SEQ_RE.match(sequence):
         raise InputError(f"sequence must be 2-4 digits like '00', got {sequence!r}")
@@ -133,7 +138,7 @@ def simulate_sequence(out_dir, *, frames: int, sensor: str = "hdl64", world_seed
         raise InputError(f"cannot create {velo}: {exc}") from exc
 
     world = cached_world(int(world_seed))
-    T = generate_trajectory(world, int(frames), int(seed), mount_height=spec.mount_height)
+    T = generate_trajectory(world, int(frames), int(seed), mount_height=spec.mount_height, step=step)
 
     for f in velo.iterdir():  # stale scans of an earlier, longer run
         if _BIN_RE.match(f.name) and int(f.name[:6]) >= frames:
@@ -190,5 +195,7 @@ def simulate_sequence(out_dir, *, frames: int, sensor: str = "hdl64", world_seed
         "ground_truth": "T_j_i = inv(T_velo_j) @ T_velo_i maps scan i (source) into scan j (target)",
         "world": world.summary(),
     }
+    if step is not None:
+        meta["step"] = float(step)
     (seq_dir / "sim.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return seq_dir
