@@ -127,13 +127,13 @@ def test_evaluate_loops_precision_recall():
     wrong = gt(i1, j1) @ _pose(3.0, 0.0)  # 3 m off
     acc = [(i0, j0, gt(i0, j0) @ _pose(0.5, 0.2, np.radians(1.0))),  # correct within 5 deg / 2 m
            (i1, j1, wrong),  # true loop, wrong transform -> FP
-           (40, 0, np.linalg.inv(gt(0, 40))),  # correct transform of a non-loop (given as j, i) -> FP
+           (40, 0, np.linalg.inv(gt(0, 40))),  # correct transform of a non-loop (given as j, i) -> TP, beyond radius
            (j2, i2, np.linalg.inv(gt(i2, j2)))]  # true loop given reversed -> TP
     r = evaluate_loops(acc, cands, T, 3.0, 20)
-    assert r["n_accepted"] == 4 and r["tp"] == 2 and r["fp"] == 2
-    assert r["fp_wrong_transform"] == 1 and r["fp_not_loop"] == 1
+    assert r["n_accepted"] == 4 and r["tp"] == 3 and r["fp"] == 1
+    assert r["tp_beyond_radius"] == 1
     assert r["n_true_loops"] == len(truth) and r["n_true_in_candidates"] == 10 and r["n_candidates"] == 12
-    assert r["precision"] == pytest.approx(0.5)
+    assert r["precision"] == pytest.approx(3 / 4)
     assert r["recall"] == pytest.approx(2 / 10)
     assert r["recall_all"] == pytest.approx(2 / len(truth))
     rows = {(p["i"], p["j"]): p for p in r["per_pair"]}
@@ -141,7 +141,7 @@ def test_evaluate_loops_precision_recall():
     assert rows[(i1, j1)]["rte_m"] == pytest.approx(3.0) and not rows[(i1, j1)]["correct"]
     # a rotation error beyond the threshold is wrong too
     r2 = evaluate_loops([(i0, j0, gt(i0, j0) @ _pose(0, 0, np.radians(6.0)))], cands, T, 3.0, 20)
-    assert r2["tp"] == 0 and r2["fp_wrong_transform"] == 1
+    assert r2["tp"] == 0 and r2["fp"] == 1
     # nothing accepted: precision undefined, recall 0
     r3 = evaluate_loops([], cands, T, 3.0, 20)
     assert np.isnan(r3["precision"]) and r3["recall"] == 0.0

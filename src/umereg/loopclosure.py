@@ -113,20 +113,21 @@ def evaluate_loops(accepted, candidates, T_world_sensor_gt, radius_m: float, min
     ``accepted``: ``(i, j, T_i_j_est)`` triples, ``T_i_j_est`` (4 x 4) mapping frame j into
     frame i (source j, target i); a triple given with ``i > j`` is read as the pair
     ``(j, i)`` with the inverted transform. ``candidates``: the ``(i, j)`` pairs that were
-    proposed (and tried). A closure is a *true positive* when ``(i, j)`` is a true loop
-    (:func:`true_loops` with ``radius_m`` / ``min_gap_frames``) and its transform is within
-    ``rot_thresh_deg`` / ``trans_thresh_m`` of the ground truth
-    ``T_i_j = inv(T_gt_i) @ T_gt_j``. Every other accepted closure is a false positive: a
-    true loop with a wrong transform (``fp_wrong_transform``) or a pair that is no loop,
-    however well registered (``fp_not_loop``).
+    proposed (and tried). An accepted closure is *correct* (a true positive) when its
+    transform is within ``rot_thresh_deg`` / ``trans_thresh_m`` of the ground truth
+    ``T_i_j = inv(T_gt_i) @ T_gt_j``, and a *false positive* otherwise: what corrupts a map
+    is a wrong edge, not a right edge between scans a little further apart than
+    ``radius_m`` (those are counted as ``tp_beyond_radius``). True loops are
+    :func:`true_loops` with ``radius_m`` / ``min_gap_frames``.
 
     Returns a dict of counts (``n_accepted``, ``n_candidates``, ``n_true_loops``,
-    ``n_true_in_candidates``, ``tp``, ``fp``, ``fp_wrong_transform``, ``fp_not_loop``,
+    ``n_true_in_candidates``, ``tp``, ``fp``, ``tp_beyond_radius``,
     ``accepted_not_candidate``), ratios (``precision = tp / n_accepted``,
-    ``recall = tp / n_true_in_candidates`` - what verification could reach -,
-    ``recall_all = tp / n_true_loops``; NaN when the denominator is 0), the thresholds,
-    and ``per_pair``: one dict per accepted closure (``i``, ``j``, ``true_loop``,
-    ``candidate``, ``rre_deg``, ``rte_m``, ``correct``), sorted by ``(i, j)``.
+    ``recall`` = correct closures of true loops among the candidates / true loops among
+    the candidates - what verification could reach -, ``recall_all`` = the same over
+    every true loop; NaN when the denominator is 0), the thresholds, and ``per_pair``: one
+    dict per accepted closure (``i``, ``j``, ``true_loop``, ``candidate``, ``rre_deg``,
+    ``rte_m``, ``correct``), sorted by ``(i, j)``.
     Duplicate accepted pairs are an error.
     """
     from umereg.metrics import registration_errors
@@ -161,7 +162,7 @@ def evaluate_loops(accepted, candidates, T_world_sensor_gt, radius_m: float, min
     rows.sort(key=lambda r: (r[0], r[1]))
 
     per_pair = []
-    tp = fp_wrong = fp_not = tp_in_cand = not_cand = 0
+    tp = fp_wrong = beyond = tp_in_cand = not_cand = 0
     for i, j, T_est in rows:
         T_gt_ij = np.linalg.inv(T_gt[i]) @ T_gt[j]
         rre, rte = registration_errors(T_est, T_gt_ij)
@@ -169,13 +170,12 @@ def evaluate_loops(accepted, candidates, T_world_sensor_gt, radius_m: float, min
         loop = (i, j) in truth
         in_cand = (i, j) in cand
         correct = bool(rre <= rot_thresh_deg and rte <= trans_thresh_m)
-        if loop and correct:
+        if correct:
             tp += 1
-            tp_in_cand += in_cand
-        elif loop:
-            fp_wrong += 1
+            tp_in_cand += loop and in_cand
+            beyond += not loop
         else:
-            fp_not += 1
+            fp_wrong += 1
         not_cand += not in_cand
         per_pair.append({"i": i, "j": j, "true_loop": loop, "candidate": in_cand, "rre_deg": rre, "rte_m": rte,
                          "correct": correct})
@@ -187,13 +187,12 @@ def evaluate_loops(accepted, candidates, T_world_sensor_gt, radius_m: float, min
         "n_true_loops": len(truth),
         "n_true_in_candidates": n_true_in_cand,
         "tp": tp,
-        "fp": fp_wrong + fp_not,
-        "fp_wrong_transform": fp_wrong,
-        "fp_not_loop": fp_not,
+        "fp": fp_wrong,
+        "tp_beyond_radius": beyond,
         "accepted_not_candidate": not_cand,
         "precision": _ratio(tp, len(rows)),
         "recall": _ratio(tp_in_cand, n_true_in_cand),
-        "recall_all": _ratio(tp, len(truth)),
+        "recall_all": _ratio(tp - beyond, len(truth)),
         "radius_m": float(radius_m),
         "min_gap_frames": int(min_gap_frames),
         "rot_thresh_deg": float(rot_thresh_deg),

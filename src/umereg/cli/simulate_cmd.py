@@ -22,6 +22,9 @@ def simulate(
     seed: int = typer.Option(0, "--seed", help="Simulation seed (trajectory, sensor noise)."),
     world: int = typer.Option(0, "--world", help="World seed (the procedural city)."),
     sequence: str = typer.Option("00", "--sequence", help="Sequence name, 2-4 digits."),
+    revisit: bool = typer.Option(False, "--revisit", help="A drive that revisits places (a route chosen for it) and "
+                                                          "a drifting odometry.txt beside the scans: input for "
+                                                          "'umereg loops'."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Simulate a drive through a procedural city and write KITTI-style scans, poses and calib."""
@@ -44,8 +47,14 @@ def simulate(
 
     t0 = time.perf_counter()
     try:
-        seq_dir = simulate_sequence(out_dir, frames=frames, sensor=sensor.strip().lower(), world_seed=world, seed=seed,
-                                    sequence=sequence, progress=not quiet)
+        if revisit:
+            from umereg.sim.revisit import simulate_revisit_sequence
+
+            seq_dir = simulate_revisit_sequence(out_dir, frames=frames, sensor=sensor.strip().lower(), world_seed=world,
+                                                sequence=sequence, progress=not quiet)
+        else:
+            seq_dir = simulate_sequence(out_dir, frames=frames, sensor=sensor.strip().lower(), world_seed=world,
+                                        seed=seed, sequence=sequence, progress=not quiet)
     except InputError as exc:
         raise fail(str(exc)) from exc
     elapsed = time.perf_counter() - t0
