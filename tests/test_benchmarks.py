@@ -268,13 +268,12 @@ def test_runner_resume_and_config_guard(tmp_path: Path):
 
 
 def test_runner_parallel_workers(tmp_path: Path):
-    # fork keeps the test fast (spawned workers re-import torch); the CLI uses spawn
-    s = run_benchmark(_toy_pairs(4), "identity", tmp_path / "par", workers=2, threads=2, progress=False, plots=False,
-                      start_method="fork")
+    # the local engine of umereg batch: two spawned worker processes, one pair per task
+    s = run_benchmark(_toy_pairs(4), "identity", tmp_path / "par", workers=2, threads=2, progress=False, plots=False)
     assert s["n_pairs"] == 4 and s["n_new"] == 4
     assert sorted(r["id"] for r in load_results(tmp_path / "par")) == ["toy0", "toy1", "toy2", "toy3"]
     cfg = json.loads((tmp_path / "par" / "config.json").read_text())
-    assert cfg["run"] == {"workers": 2, "threads_per_worker": 1}
+    assert cfg["run"] == {"workers": 2, "threads_per_worker": 1, "engine": "local"}
 
 
 def test_runner_records_method_errors(tmp_path: Path):
@@ -560,3 +559,16 @@ def test_bench_speed_end_to_end(tmp_path: Path):
     res = CliRunner().invoke(app, ["bench-speed", "--root", str(root), "--pairs", "1:0", "--methods", "identity",
                                    "--omp-wait-policy", "spin", "--out", str(tmp_path / "sp3")])
     assert res.exit_code == 2 and "omp_wait_policy" in res.output
+
+
+def test_runner_on_ray_matches_local(tmp_path: Path):
+    pytest.importorskip("ray")
+    a = run_benchmark(_toy_pairs(4), "identity", tmp_path / "local", progress=False, plots=False)
+    b = run_benchmark(_toy_pairs(4), "identity", tmp_path / "ray", workers=2, threads=2, progress=False, plots=False,
+                      engine="ray")
+    assert a["n_pairs"] == b["n_pairs"] == 4
+
+    def strip(rows):
+        return sorted(({k: v for k, v in r.items() if k != "time_s"} for r in rows), key=lambda r: r["id"])
+
+    assert strip(load_results(tmp_path / "local")) == strip(load_results(tmp_path / "ray"))

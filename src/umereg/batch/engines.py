@@ -1,8 +1,10 @@
 """Engines that run a batch's tasks: ``local`` (processes on this machine) and ``ray``.
 
-Both run the same tasks with the same worker code (``umereg.batch.worker``) and hand
-every finished row to ``on_row`` as it arrives (any order; the runner writes the list
-order). A worker that dies (killed, out of memory, a crash in native code) costs only
+Both run the same tasks with the same worker code and hand every finished row to
+``on_row`` as it arrives (any order; the runner writes the list order). A *job* says
+what a worker does (``EngineJob``): ``umereg.batch.worker.BatchJob`` registers pairs
+with prepared-cloud reuse (``umereg batch``), ``umereg.benchmarks.runner.BenchJob`` runs
+a benchmark method on pairs (``umereg bench``). A worker that dies (killed, out of memory, a crash in native code) costs only
 its unfinished pairs: they run again on a fresh worker, up to ``max_retries`` times,
 after which they come back as error rows - so every pair yields exactly one row.
 
@@ -24,15 +26,36 @@ import os
 import queue
 import time
 import traceback
-from typing import Any, Callable
+from typing import Any, Callable, Iterator, Protocol
 
 from umereg.batch.pairs import cloud_key
 from umereg.batch.plan import Task, shared_clouds
-from umereg.batch.worker import BatchJob, BatchWorker, PrepareFailure, error_row, limit_threads
+from umereg.batch.worker import limit_threads
 from umereg.errors import InputError
 
 OnRow = Callable[[dict[str, Any]], None]
 ENGINES = ("local", "ray")
+
+
+class EngineWorker(Protocol):
+    def run(self, pairs: list, shared: dict[str, Any] | None = None) -> Iterator[dict[str, Any]]: ...
+
+    def prepare(self, cloud: Any, role: str) -> Any: ...
+
+
+class EngineJob(Protocol):
+    """What an engine needs of a job (picklable: it travels to every worker)."""
+
+    threads: int  # threads per worker
+    cache_size: int  # 0: no prepared clouds shared between tasks
+
+    def make_worker(self) -> EngineWorker: ...
+
+    def error_row(self, pair: Any, message: str) -> dict[str, Any]: ...
+
+    def pair_index(self, pair: Any) -> int: ...
+
+    def fingerprint(self) -> str: ...
 
 
 def make_engine(name: str, workers: int, address: str | None = None, max_retries: int = 2):
@@ -46,30 +69,30 @@ def make_engine(name: str, workers: int, address: str | None = None, max_retries
     raise InputError(f"unknown engine {name!r}; choose one of {', '.join(ENGINES)}")
 
 
-def _retry(task: Task, done: set[int], max_retries: int, why: str, on_row: OnRow) -> list[Task]:
+def _retry(job: EngineJob, task: Task, done: set[int], max_retries: int, why: str, on_row: OnRow) -> list[Task]:
     """The tasks that rerun ``task``'s unfinished pairs after its worker died (or their
     error rows, after ``max_retries`` deaths). A task that died on its retry is split
     into single pairs, so one pair that kills its worker cannot take others with it."""
-    left = [p for p in task.pairs if p.index not in done]
+    left = [p for p in task.pairs if job.pair_index(p) not in done]
     if not left:
         return []
     attempt = task.attempt + 1
     if attempt <= max_retries:
         if attempt >= 2 and len(left) > 1:
-            return [Task(task.id, [p], attempt) for p in left]
-        return [Task(task.id, left, attempt)]
+            return [Task(task.id, [p], attempt, task.clouds) for p in left]
+        return [Task(task.id, left, attempt, task.clouds)]
     for p in left:
-        on_row(error_row(p, f"worker died on every one of {attempt} tries ({why})"))
+        on_row(job.error_row(p, f"worker died on every one of {attempt} tries ({why})"))
     return []
 
 
 # ============================================================================ local
 
 
-def _local_worker(wid: int, job: BatchJob, inbox: Any, outbox: Any) -> None:  # pragma: no cover - subprocess
+def _local_worker(wid: int, job: EngineJob, inbox: Any, outbox: Any) -> None:  # pragma: no cover - subprocess
     limit_threads(job.threads)
     try:
-        worker = BatchWorker(job)
+        worker = job.make_worker()
     except BaseException:  # noqa: BLE001
         outbox.put(("fatal", wid, None, traceback.format_exc(limit=8)))
         return
@@ -100,20 +123,20 @@ class LocalEngine:
         self.start_timeout_s = float(start_timeout_s)
         self.pids: list[int] = []  # worker pids, for tests and the summary
 
-    def run(self, job: BatchJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
+    def run(self, job: EngineJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
         if self.workers == 1 or len(tasks) <= 1:
             return self._run_inline(job, tasks, on_row)
         return self._run_pool(job, tasks, on_row)
 
-    def _run_inline(self, job: BatchJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
-        worker = BatchWorker(job)
+    def _run_inline(self, job: EngineJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
+        worker = job.make_worker()
         self.pids = [os.getpid()]
         for t in tasks:
             for row in worker.run(t.pairs):
                 on_row(row)
-        return {"workers": 1, "prepared": worker.stats.prepared, "reused": worker.stats.reused, "restarts": 0}
+        return {"workers": 1, "restarts": 0}
 
-    def _run_pool(self, job: BatchJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
+    def _run_pool(self, job: EngineJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
         ctx = mp.get_context("spawn")
         outbox = ctx.Queue()
         procs: dict[int, Any] = {}
@@ -152,7 +175,7 @@ class LocalEngine:
             holds[wid] = ([k for k in holds[wid] if k not in task.clouds] + sorted(task.clouds))[-cap:]
 
         def finished(task: Task) -> bool:
-            return all(p.index in done_in.get(task.id, ()) for p in task.pairs)
+            return all(job.pair_index(p) in done_in.get(task.id, ()) for p in task.pairs)
 
         def handle(msg: tuple) -> None:
             kind, wid, task_id, payload = msg
@@ -167,9 +190,9 @@ class LocalEngine:
                 task = busy.get(wid)
                 if task is not None:
                     for p in task.pairs:
-                        if p.index not in done_in.setdefault(task.id, set()):
-                            done_in[task.id].add(p.index)
-                            on_row(error_row(p, f"worker error: {payload.strip().splitlines()[-1]}"))
+                        if job.pair_index(p) not in done_in.setdefault(task.id, set()):
+                            done_in[task.id].add(job.pair_index(p))
+                            on_row(job.error_row(p, f"worker error: {payload.strip().splitlines()[-1]}"))
             elif kind == "done":
                 busy.pop(wid, None)
                 assign(wid)
@@ -207,7 +230,7 @@ class LocalEngine:
                     restarts += 1
                     if task is not None and not finished(task):
                         why = f"exit code {p.exitcode}"
-                        pending[:0] = _retry(task, done_in.get(task.id, set()), self.max_retries, why, on_row)
+                        pending[:0] = _retry(job, task, done_in.get(task.id, set()), self.max_retries, why, on_row)
                     if pending and restarts > self.max_retries * max(1, len(tasks)) + n:
                         raise RuntimeError("batch workers keep dying; see the rows' errors")
                     if pending or busy:
@@ -230,24 +253,24 @@ class LocalEngine:
 
 # ============================================================================ ray
 
-_RAY_WORKERS: dict[str, BatchWorker] = {}  # per Ray worker process: one BatchWorker per job
+_RAY_WORKERS: dict[str, EngineWorker] = {}  # per Ray worker process: the worker of the latest job
 
 
-def _ray_worker(job: BatchJob) -> BatchWorker:
+def _ray_worker(job: EngineJob) -> EngineWorker:
     key = job.fingerprint()
     w = _RAY_WORKERS.get(key)
     if w is None:
         limit_threads(job.threads)
         _RAY_WORKERS.clear()
-        w = _RAY_WORKERS[key] = BatchWorker(job)
+        w = _RAY_WORKERS[key] = job.make_worker()
     return w
 
 
-def _ray_prepare(job: BatchJob, cloud: Any, role: str) -> Any:  # pragma: no cover - runs in Ray workers
+def _ray_prepare(job: EngineJob, cloud: Any, role: str) -> Any:  # pragma: no cover - runs in Ray workers
     return _ray_worker(job).prepare(cloud, role)
 
 
-def _ray_run(job: BatchJob, pairs: list, keys: list[str], *prepared: Any) -> list[dict[str, Any]]:  # pragma: no cover
+def _ray_run(job: EngineJob, pairs: list, keys: list[str], *prepared: Any) -> list[dict[str, Any]]:  # pragma: no cover
     worker = _ray_worker(job)
     shared = dict(zip(keys, prepared))
     return list(worker.run(pairs, shared))
@@ -315,14 +338,14 @@ class RayEngine:
             import_ray().shutdown()
             self._started = False
 
-    def run(self, job: BatchJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
+    def run(self, job: EngineJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
         ray = self.connect()
         try:
             return self._run(ray, job, tasks, on_row)
         finally:
             self.shutdown()
 
-    def _run(self, ray, job: BatchJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
+    def _run(self, ray, job: EngineJob, tasks: list[Task], on_row: OnRow) -> dict[str, Any]:
         from ray.exceptions import RayError
 
         cpus = int(ray.cluster_resources().get("CPU", 1))
@@ -339,7 +362,7 @@ class RayEngine:
         def submit(task: Task) -> None:
             nonlocal prepared
             keys = []
-            for p in task.pairs:
+            for p in task.pairs if uses else ():
                 for cloud, role in ((p.source, "source"), (p.target, "target")):
                     k = cloud_key(cloud)
                     if k in uses and k not in keys:
@@ -367,12 +390,10 @@ class RayEngine:
                 except RayError as exc:
                     msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                     for p in task.pairs:
-                        on_row(error_row(p, f"Ray task failed after {self.max_retries} retries: {msg}"))
+                        on_row(job.error_row(p, f"Ray task failed after {self.max_retries} retries: {msg}"))
                     release(task)
                     continue
                 for row in rows:
-                    if isinstance(row, PrepareFailure):  # pragma: no cover - defensive
-                        continue
                     on_row(row)
                 release(task)
         return {"workers": cpus, "shared_clouds": len(uses), "shared_prepared": prepared}

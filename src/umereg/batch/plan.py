@@ -12,7 +12,7 @@ object store), so a cloud is rarely prepared twice.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from umereg.batch.pairs import BatchPair, cloud_key
 
@@ -24,10 +24,10 @@ class Task:
     id: int
     pairs: list[BatchPair]
     attempt: int = 0  # how many times a worker died while running this task's pairs
-    clouds: frozenset[str] = field(default=frozenset())
+    clouds: frozenset[str] | None = None  # None: the clouds of its pairs (BatchPair); a job without shared clouds passes frozenset()
 
     def __post_init__(self) -> None:
-        if not self.clouds:
+        if self.clouds is None:
             self.clouds = frozenset(k for p in self.pairs for k in (cloud_key(p.source), cloud_key(p.target)))
 
 

@@ -53,6 +53,16 @@ class BatchJob:
     cache_size: int = 64  # prepared clouds kept per worker (0: no reuse, prepare per pair)
     preset: str = "outdoor"
 
+    def make_worker(self) -> "BatchWorker":
+        return BatchWorker(self)
+
+    def error_row(self, pair: BatchPair, message: str) -> dict[str, Any]:
+        return error_row(pair, message)
+
+    @staticmethod
+    def pair_index(pair: BatchPair) -> int:
+        return pair.index
+
     def fingerprint(self) -> str:
         import hashlib
         import json

@@ -23,8 +23,7 @@ import json
 import os
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing import get_context
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -185,20 +184,53 @@ def evaluate_pair(
     return _jsonable(rec)
 
 
-def _init_worker(n_threads: int) -> None:
-    os.environ["OMP_NUM_THREADS"] = str(n_threads)
-    os.environ["NUMBA_NUM_THREADS"] = str(n_threads)
-    os.environ["MKL_NUM_THREADS"] = str(n_threads)
-    try:
-        import torch
-
-        torch.set_num_threads(n_threads)
-    except ImportError:  # pragma: no cover
-        pass
+def failed_record(pair: Any, message: str, inlier_threshold: float = 0.6) -> dict[str, Any]:
+    """The record of a pair whose worker died on every try: the estimate counts as the identity."""
+    T_gt = np.asarray(pair.T_target_source, dtype=np.float64)
+    rre, rte = registration_errors(np.eye(4), T_gt)
+    return _jsonable({"id": pair.id, "index": int(pair.metadata.get("index", 0)), "failed": True, "error": message,
+                      "time_s": 0.0, "rre_deg": float(rre), "rte_m": float(rte), "cre": float(cre(np.eye(4), T_gt)),
+                      "T_est": np.eye(4).tolist(), "T_gt": T_gt.tolist(), "extras": {},
+                      "metadata": _jsonable(pair.metadata)})
 
 
-def _worker(pair: Any, method: Method, options: dict[str, Any], inlier_threshold: float) -> dict[str, Any]:
-    return evaluate_pair(pair, method, options, inlier_threshold)
+class _BenchWorker:
+    def __init__(self, job: "BenchJob"):
+        self.job = job
+
+    def run(self, pairs: list, shared: dict[str, Any] | None = None):
+        for p in pairs:
+            yield evaluate_pair(p, self.job.method, self.job.options, self.job.inlier_threshold)
+
+    def prepare(self, cloud: Any, role: str) -> Any:  # pragma: no cover - bench tasks share no clouds
+        raise NotImplementedError("benchmark workers prepare no shared clouds")
+
+
+@dataclass(frozen=True)
+class BenchJob:
+    """A benchmark method over pairs, as a job for the batch engines (``umereg.batch.engines``)."""
+
+    method: Method
+    options: dict[str, Any]
+    inlier_threshold: float
+    threads: int
+    cache_size: int = 0  # benchmark pairs share no prepared clouds
+
+    def make_worker(self) -> _BenchWorker:
+        return _BenchWorker(self)
+
+    def error_row(self, pair: Any, message: str) -> dict[str, Any]:
+        return failed_record(pair, message, self.inlier_threshold)
+
+    @staticmethod
+    def pair_index(pair: Any) -> int:
+        return int(pair.metadata.get("index", 0))
+
+    def fingerprint(self) -> str:
+        import hashlib
+
+        return hashlib.sha1(json.dumps([self.method.name, json_clean(self.options), self.threads], sort_keys=True,
+                                       default=str).encode()).hexdigest()[:16]
 
 
 # --------------------------------------------------------------------------- run files
@@ -246,7 +278,8 @@ def run_benchmark(
     progress: bool = True,
     plots: bool = True,
     console: Any = None,
-    start_method: str = "spawn",
+    engine: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run ``method`` on every ``every``-th pair of ``dataset`` (the first ``limit`` of those).
 
@@ -254,8 +287,9 @@ def run_benchmark(
 
     Finished pairs already in ``out_dir/results.jsonl`` are skipped. ``threads`` (default:
     all cores) is split over ``workers`` processes: each runs with threads // workers.
-    Workers are started with ``start_method`` ("spawn": safe with torch / OpenMP state in
-    the parent; "fork" starts faster but only suits methods that use no thread pools).
+    ``engine``: ``local`` (``workers`` spawned processes; in this process for 1) or ``ray``
+    (a local Ray instance, or the cluster at ``address``) - the engines of ``umereg batch``,
+    one task per pair, a worker that dies replaced and its pair rerun.
     """
     m = get_method(method) if isinstance(method, str) else method
     options = dict(options or {})
@@ -276,7 +310,7 @@ def run_benchmark(
         "dataset": _jsonable(dict(info or {}, **getattr(dataset, "info", {}))),
         "umereg_version": __version__,
         "inlier_threshold_m": inlier_threshold,
-        "run": {"workers": workers, "threads_per_worker": per_worker},
+        "run": {"workers": workers, "threads_per_worker": per_worker, "engine": engine},
     }
     cfg_path, res_path = out / CONFIG_FILE, out / RESULTS_FILE
     if restart:
@@ -331,26 +365,14 @@ def run_benchmark(
             new_records.append(rec)
             bar.update(task, advance=1, status=status())
 
-        if workers == 1 or len(todo) <= 1:
-            for p in todo:
-                emit(evaluate_pair(p, m, run_opts, inlier_threshold))
-        else:
-            ctx = get_context(start_method)
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(per_worker,)) as pool:
-                pending = set()
-                it = iter(todo)
-                for p in it:
-                    pending.add(pool.submit(_worker, p, m, run_opts, inlier_threshold))
-                    if len(pending) >= 2 * workers:
-                        break
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        emit(f.result())
-                        nxt = next(it, None)
-                        if nxt is not None:
-                            pending.add(pool.submit(_worker, nxt, m, run_opts, inlier_threshold))
+        if todo:
+            from umereg.batch.engines import make_engine
+            from umereg.batch.plan import Task
+
+            job = BenchJob(m, run_opts, inlier_threshold, per_worker)
+            eng = make_engine(engine, workers, address=address)
+            tasks = [Task(k, [p], clouds=frozenset()) for k, p in enumerate(todo)]
+            eng.run(job, tasks, emit)
 
     ids = [p.id for p in selected]
     by_id = {r["id"]: r for r in load_results(out)}

@@ -47,6 +47,8 @@ def bench_command(
     every: int = typer.Option(1, help="every K-th pair only (a stratified subset of lists sorted by bin)"),
     workers: int = typer.Option(1, help="parallel worker processes (each gets threads // workers)"),
     threads: int = typer.Option(0, help="total CPU threads, 0 = all cores"),
+    engine: str = typer.Option("local", help="local (worker processes here) or ray (umereg[ray]; as umereg batch)"),
+    address: Optional[str] = typer.Option(None, help="Ray cluster address (with --engine ray); none: a local instance"),
     poses: Optional[Path] = typer.Option(None, help="folder of SemanticKITTI poses XX.txt (when not under ROOT)"),
     lists: Optional[Path] = typer.Option(None, help="folder of benchmark lists (UMERegRobust .npy, 3DMatch gt_logs, ...)"),
     gt: str = typer.Option("list", help="KITTI lists: ground truth from the 'list' or recomputed from 'poses'"),
@@ -76,7 +78,7 @@ def bench_command(
         info = {"kind": dataset, "benchmark": benchmark, "root": str(root) if root else None}
         summary = run_benchmark(pairs, method, out, options, limit=limit, every=every, workers=workers, threads=threads or None,
                                 dataset_kind=dataset, info=info, restart=restart, progress=not quiet,
-                                plots=not no_plots, console=err)
+                                plots=not no_plots, console=err, engine=engine, address=address)
     except UmeregError as exc:
         raise fail(str(exc))
     Console().print(summary_table([summary], [method], title=f"{method} on {pairs.name} ({summary['n_pairs']} pairs)"))
