@@ -261,6 +261,31 @@ def test_killed_local_worker_is_replaced_and_every_pair_comes_once(kitti_list, i
     assert [r["index"] for r in rows] == list(range(N_PAIRS))  # every pair once, in list order
     if killed_before < N_PAIRS:
         assert _stable(rows) == _stable(inline_rows)
+        assert json.loads((tmp_path / "summary.json").read_text())["throughput"]["restarts"] >= 1
+
+
+def test_killed_ray_worker_is_retried(kitti_list, inline_rows, tmp_path):
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+    proc = _cli(["batch", str(kitti_list), "--out", str(tmp_path), "--engine", "ray", "--workers", "2",
+                 "--task-size", "2", "-q", *_sets()])
+    killed = None
+    t0 = time.time()
+    while killed is None and proc.poll() is None and time.time() - t0 < 300:
+        for p in psutil.process_iter(["cmdline"]):
+            cmd = " ".join(p.info["cmdline"] or [])
+            if cmd.startswith("ray::_ray_run"):  # a Ray worker busy with a batch task
+                p.kill()
+                killed = p.pid
+                break
+        time.sleep(0.05)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
+    rows = read_rows(tmp_path / "rows.jsonl")
+    assert [r["index"] for r in rows] == list(range(N_PAIRS))
+    assert all(r["ok"] for r in rows), [r["error"] for r in rows]  # the killed task ran again
+    assert _stable(rows) == _stable(inline_rows)
+    assert killed is not None, "no busy Ray worker was seen to kill"
 
 
 def test_interrupted_run_resumes_without_redoing_pairs(kitti_list, inline_rows, tmp_path):

@@ -21,6 +21,7 @@ after which they come back as error rows - so every pair yields exactly one row.
 
 from __future__ import annotations
 
+import bisect
 import multiprocessing as mp
 import os
 import queue
@@ -145,7 +146,9 @@ class LocalEngine:
         done_in: dict[int, set[int]] = {}  # task id -> pair indices whose rows arrived
         holds: dict[int, list[str]] = {}  # clouds each worker has prepared (most recent last)
         ready: set[int] = set()
-        pending = list(tasks)
+        pending = sorted(tasks, key=lambda t: t.id)  # in plan (locality) order
+        pending_ids = [t.id for t in pending]
+        retries: list[Task] = []  # unfinished pairs of a dead worker's task: first out
         restarts = 0
         next_wid = 0
         n = min(self.workers, len(tasks))
@@ -161,13 +164,33 @@ class LocalEngine:
             procs[wid] = p
             holds[wid] = []
 
+        first_picks = [0]  # how many workers took their first task
+        last: dict[int, int] = {}  # worker id -> id of the last task it took
+
+        def take(wid: int) -> Task:
+            """The next task for ``wid``: a retry first; a fresh worker starts at its own share
+            of the locality-ordered list (so the workers walk apart through it instead of all
+            preparing the same clouds); else the task sharing the most clouds with what the
+            worker holds among the few after its last one and the first few pending."""
+            if retries:
+                return retries.pop(0)
+            if wid not in last:
+                k = first_picks[0]
+                first_picks[0] += 1
+                i = min(len(pending) - 1, k * len(pending) // max(1, n)) if k < n else 0
+            else:
+                have = set(holds[wid])
+                j = bisect.bisect_left(pending_ids, last[wid] + 1)
+                near = list(range(j, min(j + 4, len(pending)))) + list(range(min(4, len(pending))))
+                i = max(near, key=lambda q: (len(pending[q].clouds & have), q >= j, -q))
+            pending_ids.pop(i)
+            return pending.pop(i)
+
         def assign(wid: int) -> None:
-            if not pending:
+            if not pending and not retries:
                 return
-            have = set(holds[wid])
-            window = pending[:64]
-            best = max(range(len(window)), key=lambda i: (len(window[i].clouds & have), -i))
-            task = pending.pop(best)
+            task = take(wid)
+            last[wid] = task.id
             busy[wid] = task
             done_in.setdefault(task.id, set())
             inboxes[wid].put((task.id, task.pairs))
@@ -210,7 +233,7 @@ class LocalEngine:
             for _ in range(n):
                 start()
             t_start = time.monotonic()
-            while pending or busy:
+            while pending or retries or busy:
                 try:
                     handle(outbox.get(timeout=0.25))
                     continue
@@ -225,15 +248,15 @@ class LocalEngine:
                     task = busy.pop(wid, None)
                     procs.pop(wid)
                     ready.discard(wid)
-                    if task is None and not pending:
+                    if task is None and not (pending or retries):
                         continue
                     restarts += 1
                     if task is not None and not finished(task):
                         why = f"exit code {p.exitcode}"
-                        pending[:0] = _retry(job, task, done_in.get(task.id, set()), self.max_retries, why, on_row)
-                    if pending and restarts > self.max_retries * max(1, len(tasks)) + n:
+                        retries[:0] = _retry(job, task, done_in.get(task.id, set()), self.max_retries, why, on_row)
+                    if (pending or retries) and restarts > self.max_retries * max(1, len(tasks)) + n:
                         raise RuntimeError("batch workers keep dying; see the rows' errors")
-                    if pending or busy:
+                    if pending or retries or busy:
                         start()
             return {"workers": n, "restarts": restarts}
         finally:
@@ -266,8 +289,12 @@ def _ray_worker(job: EngineJob) -> EngineWorker:
     return w
 
 
-def _ray_prepare(job: EngineJob, cloud: Any, role: str) -> Any:  # pragma: no cover - runs in Ray workers
-    return _ray_worker(job).prepare(cloud, role)
+def _ray_prepare(job: EngineJob, cloud: Any, role: str) -> tuple[Any, float]:  # pragma: no cover - Ray worker
+    """The prepared cloud and the CPU seconds it took (two objects: the driver fetches
+    only the small one)."""
+    c0 = time.process_time()
+    prepared = _ray_worker(job).prepare(cloud, role)
+    return prepared, time.process_time() - c0
 
 
 def _ray_run(job: EngineJob, pairs: list, keys: list[str], *prepared: Any) -> list[dict[str, Any]]:  # pragma: no cover
@@ -349,7 +376,7 @@ class RayEngine:
         from ray.exceptions import RayError
 
         cpus = int(ray.cluster_resources().get("CPU", 1))
-        prep = ray.remote(_ray_prepare).options(num_cpus=job.threads, max_retries=self.max_retries)
+        prep = ray.remote(_ray_prepare).options(num_cpus=job.threads, max_retries=self.max_retries, num_returns=2)
         run = ray.remote(_ray_run).options(num_cpus=job.threads, max_retries=self.max_retries, retry_exceptions=False)
         uses = shared_clouds(tasks) if job.cache_size > 0 else {}
         refs: dict[str, Any] = {}  # shared cloud key -> ObjectRef of its prepared cloud
@@ -358,6 +385,7 @@ class RayEngine:
         queue_ = list(tasks)
         window = max(2, 2 * cpus)
         prepared = 0
+        prep_cpu: list[Any] = []  # refs of the CPU seconds of each shared preparation
 
         def submit(task: Task) -> None:
             nonlocal prepared
@@ -367,7 +395,8 @@ class RayEngine:
                     k = cloud_key(cloud)
                     if k in uses and k not in keys:
                         if k not in refs:
-                            refs[k] = prep.remote(job, cloud, role)
+                            refs[k], cpu_ref = prep.remote(job, cloud, role)
+                            prep_cpu.append(cpu_ref)
                             prepared += 1
                         keys.append(k)
             in_flight[run.remote(job, task.pairs, keys, *[refs[k] for k in keys])] = task
@@ -396,4 +425,8 @@ class RayEngine:
                 for row in rows:
                     on_row(row)
                 release(task)
-        return {"workers": cpus, "shared_clouds": len(uses), "shared_prepared": prepared}
+        try:
+            cpu = float(sum(ray.get(prep_cpu))) if prep_cpu else 0.0
+        except RayError:  # pragma: no cover - a preparation whose every try died
+            cpu = float("nan")
+        return {"workers": cpus, "shared_clouds": len(uses), "shared_prepared": prepared, "shared_prepare_cpu_s": cpu}

@@ -64,6 +64,17 @@ def _cut_partial_line(path: Path) -> None:
         fh.truncate(cut)
 
 
+_BRIEF = ("index", "ok", "verdict", "success_normal", "success_strict", "rre_deg", "rte_m")
+
+
+def _brief(row: dict[str, Any]) -> dict[str, Any]:
+    """The fields of a row the summary and the progress bar read."""
+    out = {k: row[k] for k in _BRIEF if k in row}
+    t = row.get("timings") or {}
+    out["timings"] = {k: t[k] for k in ("reused", "cpu_s", "register_s") if k in t}
+    return out
+
+
 def _identity(cfg: dict[str, Any]) -> Any:
     return {"registration": cfg.get("registration"), "pairs": cfg.get("pairs", {}).get("fingerprint")}
 
@@ -150,9 +161,24 @@ def run_batch(
     cfg_path.write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     _cut_partial_line(rows_path)
-    by_index = {int(r["index"]): r for r in read_rows(rows_path) if 0 <= int(r["index"]) < len(pairs)}
-    todo = [p for p in pairs if p.index not in by_index]
-    n_before = len(by_index)
+    # rows stay on disk: in memory only each row's place in the file and the few fields the
+    # summary reads, so a list of 10^6 pairs does not need 10^6 rows in memory
+    where: dict[int, tuple[int, int]] = {}  # pair index -> (byte offset, length) in rows.jsonl
+    brief: dict[int, dict[str, Any]] = {}
+    if rows_path.is_file():
+        with open(rows_path, "rb") as fh:
+            off = 0
+            for line in fh:
+                try:
+                    row = json.loads(line)
+                    i = int(row["index"])
+                except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                    row, i = None, -1
+                if row is not None and 0 <= i < len(pairs) and i not in where:
+                    where[i], brief[i] = (off, len(line)), _brief(row)
+                off += len(line)
+    todo = [p for p in pairs if p.index not in where]
+    n_before = len(where)
     tasks = plan_tasks(todo, task_size) if todo else []
 
     from rich.console import Console
@@ -171,7 +197,7 @@ def run_batch(
             s += f", RR {100 * np.mean([bool(r.get('success_normal')) for r in new]):.0f}%"
         return s
 
-    with open(rows_path, "a") as fh, Progress(
+    with open(rows_path, "ab") as fh, Progress(
         TextColumn("[bold]batch[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
         console=console, disable=not progress, transient=False,
@@ -181,25 +207,31 @@ def run_batch(
 
         def on_row(row: dict[str, Any]) -> None:
             i = int(row["index"])
-            if i in by_index:  # a retried task's pair that had already come back
+            if i in where:  # a retried task's pair that had already come back
                 return
-            by_index[i] = row
-            fh.write(json.dumps(row) + "\n")
+            line = (json.dumps(row) + "\n").encode()
+            where[i] = (fh.tell(), len(line))
+            fh.write(line)
             fh.flush()
-            new.append(row)
+            brief[i] = _brief(row)
+            new.append(brief[i])
             bar.update(bar_task, advance=1, status=status())
 
         if tasks:
             engine_info = eng.run(job, tasks, on_row) or {}
     wall = time.perf_counter() - t0
 
-    missing = [p.index for p in pairs if p.index not in by_index]
+    missing = [p.index for p in pairs if p.index not in where]
     if missing:  # pragma: no cover - the engines guarantee a row per pair
         raise RuntimeError(f"{len(missing)} pairs have no row (first: {missing[:5]})")
-    rows = [by_index[p.index] for p in pairs]
     tmp = rows_path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    with open(rows_path, "rb") as src, open(tmp, "wb") as dst:
+        for p in pairs:
+            off, n = where[p.index]
+            src.seek(off)
+            dst.write(src.read(n))
     os.replace(tmp, rows_path)
+    rows = [brief[p.index] for p in pairs]
     summary = summarize_rows(rows, new, wall, workers, eng.name, engine_info, n_before)
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     return summary
@@ -229,11 +261,12 @@ def summarize_rows(rows: list[dict[str, Any]], new: list[dict[str, Any]], wall_s
         if rre:
             out["median_rre_deg"], out["median_rte_m"] = float(np.median(rre)), float(np.median(rte))
     tim = [r.get("timings") or {} for r in new]
-    n_prep = sum(1 for t in tim for used in t.get("reused", []) if not used)
+    # clouds prepared inside the pairs' tasks, plus those Ray prepared once as their own tasks
+    n_prep = sum(1 for t in tim for used in t.get("reused", []) if not used) + engine_info.get("shared_prepared", 0)
     out["throughput"] = {
         "engine": engine, "workers": workers, "wall_s": wall_s,
         "pairs_per_min": 60.0 * len(new) / wall_s if new and wall_s > 0 else None,
-        "cpu_s_in_workers": float(sum(t.get("cpu_s", 0.0) for t in tim)),
+        "cpu_s_in_workers": float(sum(t.get("cpu_s", 0.0) for t in tim)) + engine_info.get("shared_prepare_cpu_s", 0.0),
         "clouds_prepared": n_prep, "clouds_prepared_per_pair": n_prep / len(new) if new else None,
         "median_register_s": float(np.median([t["register_s"] for t in tim if "register_s" in t])) if tim else None,
         **{k: v for k, v in engine_info.items() if k != "workers"},
