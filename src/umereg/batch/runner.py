@@ -98,7 +98,7 @@ def run_batch(
     threads_per_worker: int = 1,
     address: str | None = None,
     reuse: bool = True,
-    cache_size: int = 64,
+    cache_size: int = 16,
     task_size: int | None = None,
     max_retries: int = 2,
     restart: bool = False,

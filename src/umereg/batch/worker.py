@@ -50,7 +50,7 @@ class BatchJob:
 
     config: dict[str, Any]
     threads: int = 1  # numba / torch threads per worker
-    cache_size: int = 64  # prepared clouds kept per worker (0: no reuse, prepare per pair)
+    cache_size: int = 16  # prepared clouds kept per worker, 15-40 MB each (0: no reuse, prepare per pair)
     preset: str = "outdoor"
 
     def make_worker(self) -> "BatchWorker":
