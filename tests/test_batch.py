@@ -306,3 +306,10 @@ def test_interrupted_run_resumes_without_redoing_pairs(kitti_list, inline_rows, 
     assert summary["n_resumed"] == n_done and summary["n_new"] == N_PAIRS - n_done
     rows = read_rows(tmp_path / "rows.jsonl")
     assert _stable(rows) == _stable(inline_rows)
+
+
+@pytest.mark.parametrize("name, n", [("3dmatch", 2), ("bunny", 1)])
+def test_shared_pairs_tables(shared_data, name, n):
+    pairs = load_batch_pairs(shared_data / name / "pairs.txt")
+    assert len(pairs) == n
+    assert all(Path(p.source.path).is_file() and Path(p.target.path).is_file() and p.T_gt is not None for p in pairs)

@@ -78,16 +78,22 @@ _G2O_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 # validation helpers
 
 
-def _check_rigid(T: Any, what: str) -> np.ndarray:
-    """``T`` as a (4,4) float64 copy, or InputError if it is not a finite rigid transform."""
+def _finite_matrix(x: Any, shape: tuple[int, int], what: str, name: str) -> np.ndarray:
+    """``x`` as a float64 copy of ``shape`` with finite entries, or InputError."""
     try:
-        M = np.array(T, dtype=np.float64)
+        M = np.array(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise InputError(f"{what}: not a numeric 4x4 matrix ({exc})") from None
-    if M.shape != (4, 4):
-        raise InputError(f"{what}: expected a 4x4 matrix, got shape {M.shape}")
+        raise InputError(f"{what}: not {name} of numbers ({exc})") from None
+    if M.shape != shape:
+        raise InputError(f"{what}: expected {name}, got shape {M.shape}")
     if not np.all(np.isfinite(M)):
         raise InputError(f"{what}: contains NaN or infinite values")
+    return M
+
+
+def _check_rigid(T: Any, what: str) -> np.ndarray:
+    """``T`` as a (4,4) float64 copy, or InputError if it is not a finite rigid transform."""
+    M = _finite_matrix(T, (4, 4), what, "a 4x4 matrix")
     if np.max(np.abs(M[3] - (0.0, 0.0, 0.0, 1.0))) > _RIGID_TOL:
         raise InputError(f"{what}: last row must be [0, 0, 0, 1], got {M[3].tolist()}")
     R = M[:3, :3]
@@ -112,14 +118,7 @@ def _check_poses(poses: Any, what: str = "poses") -> np.ndarray:
 
 def _check_information(info: Any, what: str) -> np.ndarray:
     """``info`` as a (6,6) symmetric positive-definite float64 copy, or InputError."""
-    try:
-        M = np.array(info, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{what}: not a numeric 6x6 matrix ({exc})") from None
-    if M.shape != (6, 6):
-        raise InputError(f"{what}: expected a 6x6 information matrix, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise InputError(f"{what}: information matrix contains NaN or infinite values")
+    M = _finite_matrix(info, (6, 6), what, "a 6x6 information matrix")
     scale = max(float(np.max(np.abs(M))), 1e-300)
     if np.max(np.abs(M - M.T)) > 1e-9 * scale:
         raise InputError(f"{what}: information matrix is not symmetric")

@@ -35,8 +35,8 @@ CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
 
 
-def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The rows of a ``rows.jsonl`` (a line cut short by a crash is skipped)."""
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The JSON objects of a JSONL file, one a line (a line cut short by a crash is skipped)."""
     path = Path(path)
     out = []
     if path.is_file():
@@ -44,12 +44,17 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
             if not line.strip():
                 continue
             try:
-                row = json.loads(line)
+                rec = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            if isinstance(row, dict) and "index" in row:
-                out.append(row)
+            if isinstance(rec, dict):
+                out.append(rec)
     return out
+
+
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a batch's ``rows.jsonl``."""
+    return [r for r in read_jsonl(path) if "index" in r]
 
 
 def _cut_partial_line(path: Path) -> None:

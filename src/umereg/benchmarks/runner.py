@@ -238,17 +238,9 @@ class BenchJob:
 
 def load_results(run_dir: str | Path) -> list[dict[str, Any]]:
     """Records of ``results.jsonl`` (a truncated last line from a crash is ignored)."""
-    path = Path(run_dir) / RESULTS_FILE
-    out = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            if not line.strip():
-                continue
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
+    from umereg.batch.runner import read_jsonl
+
+    return read_jsonl(Path(run_dir) / RESULTS_FILE)
 
 
 def _identity_of(cfg: dict[str, Any]) -> dict[str, Any]:
