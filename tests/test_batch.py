@@ -313,3 +313,13 @@ def test_shared_pairs_tables(shared_data, name, n):
     pairs = load_batch_pairs(shared_data / name / "pairs.txt")
     assert len(pairs) == n
     assert all(Path(p.source.path).is_file() and Path(p.target.path).is_file() and p.T_gt is not None for p in pairs)
+
+
+def test_missing_ray_is_a_clear_error(kitti_list, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(InputError, match=r"umereg\[ray\]"):
+        run_batch(load_batch_pairs(kitti_list), tmp_path, _config(), engine="ray", progress=False)
+    res = subprocess.run(UMEREG + ["batch", str(kitti_list), "--out", str(tmp_path / "o"), "--engine", "ray",
+                                   "--address", "127.0.0.1:1", "-q"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and ("cannot reach" in res.stderr or "umereg[ray]" in res.stderr)
+    assert "Traceback" not in res.stderr
