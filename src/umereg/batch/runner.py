@@ -69,7 +69,7 @@ def _cut_partial_line(path: Path) -> None:
         fh.truncate(cut)
 
 
-_BRIEF = ("index", "ok", "verdict", "success_normal", "success_strict", "rre_deg", "rte_m")
+_BRIEF = ("index", "id", "ok", "error", "verdict", "success_normal", "success_strict", "rre_deg", "rte_m")
 
 
 def _brief(row: dict[str, Any]) -> dict[str, Any]:
@@ -252,6 +252,7 @@ def summarize_rows(rows: list[dict[str, Any]], new: list[dict[str, Any]], wall_s
         "n_pairs": len(rows), "n_registered": sum(1 for r in rows if r.get("ok")),
         "n_errors": sum(1 for r in rows if not r.get("ok")), "verdicts": verdicts,
         "n_new": len(new), "n_resumed": n_before,
+        "first_errors": [f"{r.get('id')}: {r.get('error')}" for r in rows if not r.get("ok")][:5],
     }
     gt = [r for r in rows if "success_normal" in r]
     if gt:
@@ -269,7 +270,7 @@ def summarize_rows(rows: list[dict[str, Any]], new: list[dict[str, Any]], wall_s
     # clouds prepared inside the pairs' tasks, plus those Ray prepared once as their own tasks
     n_prep = sum(1 for t in tim for used in t.get("reused", []) if not used) + engine_info.get("shared_prepared", 0)
     out["throughput"] = {
-        "engine": engine, "workers": workers, "wall_s": wall_s,
+        "engine": engine, "workers": engine_info.get("workers", workers), "wall_s": wall_s,
         "pairs_per_min": 60.0 * len(new) / wall_s if new and wall_s > 0 else None,
         "cpu_s_in_workers": float(sum(t.get("cpu_s", 0.0) for t in tim)) + engine_info.get("shared_prepare_cpu_s", 0.0),
         "clouds_prepared": n_prep, "clouds_prepared_per_pair": n_prep / len(new) if new else None,
@@ -284,6 +285,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     th = summary["throughput"]
     lines = [f"{summary['n_pairs']} pairs: {summary['n_registered']} registered, {summary['n_errors']} errors; "
              f"verdicts " + ", ".join(f"{k} {v}" for k, v in sorted(summary["verdicts"].items()))]
+    for e in summary.get("first_errors", []):
+        lines.append(f"  error: {e}")
     if "rr_normal" in summary:
         lines.append(f"against the list's ground truth ({summary['with_ground_truth']} pairs): RR normal "
                      f"{100 * summary['rr_normal']:.1f} %, strict {100 * summary['rr_strict']:.1f} %; accepted as ok "

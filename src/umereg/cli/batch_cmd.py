@@ -37,7 +37,10 @@ def batch_command(
     """Register every pair of PAIRS: one JSONL row per pair, in list order, resumable.
 
     Each cloud is prepared once per worker and reused by all its pairs. Rerun the same
-    command after a crash or Ctrl-C: finished pairs are kept and not registered again."""
+    command after a crash or Ctrl-C: finished pairs are kept and not registered again.
+
+    Exit codes: 0 every pair has its row (rows of pairs that failed say why: ok false,
+    error; the first few are printed); 2 bad input or options; 130 interrupted."""
     from rich.console import Console
 
     from umereg.batch.pairs import load_batch_pairs
