@@ -33,7 +33,7 @@ from __future__ import annotations
 import os
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Iterator
 
 import numpy as np
@@ -99,14 +99,6 @@ def limit_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-@dataclass
-class _Stats:
-    prepared: int = 0
-    reused: int = 0
-    pairs: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
 class BatchWorker:
     """One worker's Registrar and prepared-cloud cache (see the module docstring)."""
 
@@ -120,7 +112,6 @@ class BatchWorker:
         c_src, c_tgt = self.registrar.colorings
         self._one_coloring = c_src is c_tgt
         self.cache: OrderedDict[str, Any] = OrderedDict()
-        self.stats = _Stats()
 
     # ------------------------------------------------------------------ clouds
     def _key(self, cloud: PointsFile, role: str) -> str:
@@ -148,15 +139,12 @@ class BatchWorker:
         """``(prepared cloud or PrepareFailure, seconds spent, reused)``."""
         key = self._key(cloud, role)
         if shared and key in shared:
-            self.stats.reused += 1
             return shared[key], 0.0, True
         if key in self.cache:
             self.cache.move_to_end(key)
-            self.stats.reused += 1
             return self.cache[key], 0.0, True
         t0 = time.perf_counter()
         prepared = self.prepare(cloud, role)
-        self.stats.prepared += 1
         if self.job.cache_size > 0:
             self.cache[key] = prepared
             while len(self.cache) > self.job.cache_size:
@@ -190,7 +178,6 @@ class BatchWorker:
             row["error"] = f"{type(exc).__name__}: {exc}"
         except Exception as exc:  # noqa: BLE001 - a crash on one pair is that pair's result
             row["error"] = f"{type(exc).__name__} while registering: {exc}"
-        self.stats.pairs += 1
         row["timings"] = {"prepare_source_s": t_src, "prepare_target_s": t_tgt, "register_s": time.perf_counter() - t1,
                           "total_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
                           "reused": [r_src, r_tgt], "worker": os.getpid()}
