@@ -226,7 +226,9 @@ def test_unreadable_cloud_is_an_error_row_not_a_crash(kitti_list, tmp_path):
 
 def _cli(args, **kw):
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
-    return subprocess.Popen(UMEREG + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **kw)
+    # a child of a background job starts with SIGINT ignored: give it the default, as a terminal would
+    return subprocess.Popen(UMEREG + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw)
 
 
 def _sets():
@@ -294,10 +296,7 @@ def test_interrupted_run_resumes_without_redoing_pairs(kitti_list, inline_rows, 
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     n_done = len(read_rows(tmp_path / "rows.jsonl"))
-    if proc.returncode == 0:  # it finished before the signal landed
-        assert n_done == N_PAIRS
-        return
-    assert proc.returncode == 130 and "resume" in err
+    assert proc.returncode == 130 and "resume" in err, (proc.returncode, err)
     assert 2 <= n_done < N_PAIRS
     res = subprocess.run(UMEREG + ["batch", str(kitti_list), "--out", str(tmp_path), "--workers", "1", "-q", *_sets()],
                          capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"), timeout=600)

@@ -1512,8 +1512,11 @@ def test_ctrl_c_during_bench_leaves_a_resumable_run(tmp_path):
     script.write_text(_INTERRUPT_SCRIPT)
     out = tmp_path / "run"
     tests_dir = str(Path(__file__).parent)
+    # a child of a background job starts with SIGINT ignored (and Python then installs no
+    # KeyboardInterrupt handler): give it the default disposition, as a terminal would
     proc = subprocess.Popen([sys.executable, str(script), tests_dir, str(out), "1.0"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     results = out / "results.jsonl"
     deadline = time.time() + 60
     while time.time() < deadline and not (results.is_file() and results.read_text().count("\n") >= 1):
