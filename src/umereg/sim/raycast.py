@@ -552,6 +552,17 @@ def build_grid(bounds, x0, y0, cs, nx, ny):
 # --------------------------------------------------------------------------- tracing
 
 
+@nb.njit(cache=True, inline="always")
+def _dda_axis(o, d, i, cs, lo):
+    """Grid walk set-up along one axis for a ray from ``o`` with direction ``d`` in cell ``i``
+    of size ``cs`` starting at ``lo``: (step, t per cell, t of the first cell boundary)."""
+    if d > 1e-12:
+        return 1, cs / d, ((i + 1) * cs + lo - o) / d
+    if d < -1e-12:
+        return -1, -cs / d, (i * cs + lo - o) / d
+    return 0, INF, INF
+
+
 @nb.njit(cache=True)
 def _trace(ray, ox, oy, oz, dx, dy, dz, tmax, salt, base, raise_mm, lip, code, gp, ground_refl, ground_cls,
            ptype, center, rot, half, refl, cls, poros, pen, fparams, gg, cell_start, cell_items, cell_zmax,
@@ -579,30 +590,8 @@ def _trace(ray, ox, oy, oz, dx, dy, dz, tmax, salt, base, raise_mm, lip, code, g
     iy = int(math.floor(fy))
     t_lim = tmax
     if 0 <= ix < gnx and 0 <= iy < gny:
-        if dx > 1e-12:
-            sx = 1
-            tdx = cs / dx
-            tmx = ((ix + 1) * cs + x0 - ox) / dx
-        elif dx < -1e-12:
-            sx = -1
-            tdx = -cs / dx
-            tmx = (ix * cs + x0 - ox) / dx
-        else:
-            sx = 0
-            tdx = INF
-            tmx = INF
-        if dy > 1e-12:
-            sy = 1
-            tdy = cs / dy
-            tmy = ((iy + 1) * cs + y0 - oy) / dy
-        elif dy < -1e-12:
-            sy = -1
-            tdy = -cs / dy
-            tmy = (iy * cs + y0 - oy) / dy
-        else:
-            sy = 0
-            tdy = INF
-            tmy = INF
+        sx, tdx, tmx = _dda_axis(ox, dx, ix, cs, x0)
+        sy, tdy, tmy = _dda_axis(oy, dy, iy, cs, y0)
         t_cur = 0.0
         while True:
             t_next = tmx if tmx < tmy else tmy

@@ -20,7 +20,7 @@ import math
 import numba as nb
 import numpy as np
 
-from umereg.sim.raycast import PRIM_BOX, PRIM_CYLINDER, _intersect
+from umereg.sim.raycast import PRIM_BOX, PRIM_CYLINDER, _dda_axis, _intersect
 
 INF = np.inf
 HIT_FLOOR = -1
@@ -193,30 +193,8 @@ def trace(ox, oy, oz, dx, dy, dz, tmax, sc, rooms, floor_alb, ceil_alb, ptype, c
     ix = int(math.floor((ox - x0) / cs))
     iy = int(math.floor((oy - y0) / cs))
     if 0 <= ix < gnx and 0 <= iy < gny:
-        if dx > 1e-12:
-            sx = 1
-            tdx = cs / dx
-            tmx = ((ix + 1) * cs + x0 - ox) / dx
-        elif dx < -1e-12:
-            sx = -1
-            tdx = -cs / dx
-            tmx = (ix * cs + x0 - ox) / dx
-        else:
-            sx = 0
-            tdx = INF
-            tmx = INF
-        if dy > 1e-12:
-            sy = 1
-            tdy = cs / dy
-            tmy = ((iy + 1) * cs + y0 - oy) / dy
-        elif dy < -1e-12:
-            sy = -1
-            tdy = -cs / dy
-            tmy = (iy * cs + y0 - oy) / dy
-        else:
-            sy = 0
-            tdy = INF
-            tmy = INF
+        sx, tdx, tmx = _dda_axis(ox, dx, ix, cs, x0)
+        sy, tdy, tmy = _dda_axis(oy, dy, iy, cs, y0)
         t_cur = 0.0
         while True:
             t_next = tmx if tmx < tmy else tmy
