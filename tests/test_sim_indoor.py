@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,3 +315,16 @@ def test_bad_arguments_raise_input_error(scene, frags, tmp_path):
     f.write_text("x")
     with pytest.raises(InputError):
         indoor.write_indoor_scene(f, SCENE, 1, frames_per_fragment=2, camera=FAST)
+
+
+def test_benchmark_lists_load_like_3dmatch(tmp_path):
+    from umereg.datasets.threedmatch import load_3dmatch
+    from umereg.sim.indoor.lists import build_indoor_lists
+
+    info = build_indoor_lists(tmp_path, scene_seeds=(7,), n_fragments=3, progress=False)
+    assert (tmp_path / "sim-scene-7" / "cloud_bin_2.ply").is_file()
+    for lst in ("3DMatch", "3DLoMatch"):
+        pairs = load_3dmatch(tmp_path, tmp_path, lst)
+        assert len(pairs) == info["lists"][lst]["total"]
+        lo, hi = info["lists"][lst]["overlap"]
+        assert all(lo < p.metadata["overlap"] <= hi and Path(p.source.path).is_file() for p in pairs)
