@@ -292,12 +292,12 @@ def test_killed_ray_worker_is_retried(kitti_list, inline_rows, tmp_path):
 
 def test_interrupted_run_resumes_without_redoing_pairs(kitti_list, inline_rows, tmp_path):
     proc = _cli(["batch", str(kitti_list), "--out", str(tmp_path), "--workers", "1", "-q", *_sets()])
-    _wait_rows(tmp_path / "rows.jsonl", 2, proc)
+    _wait_rows(tmp_path / "rows.jsonl", 1, proc)  # the first row: four pairs (seconds of work) still to go
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     n_done = len(read_rows(tmp_path / "rows.jsonl"))
-    assert proc.returncode == 130 and "resume" in err, (proc.returncode, err)
-    assert 2 <= n_done < N_PAIRS
+    assert proc.returncode == 130 and "resume" in err, (proc.returncode, n_done, err)
+    assert 1 <= n_done < N_PAIRS
     res = subprocess.run(UMEREG + ["batch", str(kitti_list), "--out", str(tmp_path), "--workers", "1", "-q", *_sets()],
                          capture_output=True, text=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"), timeout=600)
     assert res.returncode == 0, res.stderr

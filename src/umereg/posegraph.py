@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from umereg.datasets.kitti import read_kitti_poses  # noqa: F401 - re-exported beside write_kitti_poses
 from umereg.errors import InputError
 
 __all__ = [
@@ -503,24 +504,6 @@ def write_kitti_poses(path: str | os.PathLike[str], poses: np.ndarray) -> None:
     P = _check_poses(poses)
     lines = [" ".join(_num(v) for v in T[:3].ravel()) for T in P]
     _write_text(_as_path(path), "".join(line + "\n" for line in lines))
-
-
-def read_kitti_poses(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read a KITTI trajectory (12 numbers per line) as (F,4,4) poses."""
-    p = _as_path(path)
-    out = []
-    for lineno, raw in enumerate(_read_lines(p), 1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        where = f"{p}:{lineno}"
-        values = _floats(line.split(), where)
-        if len(values) != 12:
-            raise InputError(f"{where}: a KITTI pose line needs 12 numbers, got {len(values)}")
-        T = np.eye(4)
-        T[:3] = np.reshape(values, (3, 4))
-        out.append(_check_rigid(T, where))
-    return np.array(out, dtype=np.float64).reshape(-1, 4, 4)
 
 
 def write_tum_poses(

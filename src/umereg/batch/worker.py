@@ -120,16 +120,10 @@ class BatchWorker:
     def prepare(self, cloud: PointsFile, role: str = "source") -> Any:
         """The prepared cloud (or a ``PrepareFailure``), made now: no cache involved."""
         from umereg.errors import DegenerateInputError
-        from umereg.io import read_points
 
         try:
-            raw = read_points(cloud.path)
-            if cloud.transform is not None:
-                from umereg.geometry import transform_points
-
-                pts = np.asarray(raw, dtype=np.float64)[:, :3]
-                raw = transform_points(np.asarray(cloud.transform, dtype=np.float64), pts)
-            return self.registrar.prepare(raw, name=os.path.basename(cloud.path), role=role)
+            # PointsFile reads the file (every umereg.io format, .pth fragments) and applies its transform
+            return self.registrar.prepare(cloud(), name=os.path.basename(cloud.path), role=role)
         except (InputError, DegenerateInputError, OSError, ValueError) as exc:
             return PrepareFailure(f"{type(exc).__name__}: {exc}")
         except Exception as exc:  # noqa: BLE001 - one bad cloud must not stop the batch

@@ -232,6 +232,14 @@ def local_slope_bound(raise_mm, res, cell):
 # --------------------------------------------------------------------------- primitives
 
 
+@nb.njit(cache=True, inline="always")
+def _to_local(R, x, y, z):
+    """``R^T (x, y, z)``: a world-frame vector in the frame of a primitive with rotation ``R``."""
+    return (R[0, 0] * x + R[1, 0] * y + R[2, 0] * z,
+            R[0, 1] * x + R[1, 1] * y + R[2, 1] * z,
+            R[0, 2] * x + R[1, 2] * y + R[2, 2] * z)
+
+
 @nb.njit(cache=True)
 def _slab(o, d, h, t0, t1, axis, ax, sgn):
     """One axis of the slab test. Returns updated (t0, t1, axis, sgn, miss)."""
@@ -342,12 +350,8 @@ def _intersect(p, ox, oy, oz, dx, dy, dz, tmin, tmax, ptype, center, rot, half, 
     cy = oy - center[p, 1]
     cz = oz - center[p, 2]
     R = rot[p]
-    olx = R[0, 0] * cx + R[1, 0] * cy + R[2, 0] * cz
-    oly = R[0, 1] * cx + R[1, 1] * cy + R[2, 1] * cz
-    olz = R[0, 2] * cx + R[1, 2] * cy + R[2, 2] * cz
-    dlx = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-    dly = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-    dlz = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+    olx, oly, olz = _to_local(R, cx, cy, cz)
+    dlx, dly, dlz = _to_local(R, dx, dy, dz)
     hx = half[p, 0]
     hy = half[p, 1]
     hz = half[p, 2]

@@ -20,7 +20,7 @@ import math
 import numba as nb
 import numpy as np
 
-from umereg.sim.raycast import PRIM_BOX, PRIM_CYLINDER, _dda_axis, _intersect
+from umereg.sim.raycast import PRIM_BOX, PRIM_CYLINDER, _dda_axis, _intersect, _slab, _to_local
 
 INF = np.inf
 HIT_FLOOR = -1
@@ -47,6 +47,20 @@ def _room_of(x, y, rooms):
 
 
 @nb.njit(cache=True, inline="always")
+def pixel_ray(R, xc, yc):
+    """World-frame unit direction of the pixel at normalised image coordinates ``(xc, yc)``
+    of a camera with rotation ``R`` (camera z forward), and ``|(xc, yc, 1)|`` (depth z of a
+    point at range r along it: ``z = r / nrm``). Returns ``(dx, dy, dz, nrm)``."""
+    nrm = math.sqrt(xc * xc + yc * yc + 1.0)
+    ex = xc / nrm
+    ey = yc / nrm
+    ez = 1.0 / nrm
+    return (R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez,
+            R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez,
+            R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez, nrm)
+
+
+@nb.njit(cache=True, inline="always")
 def _hit_t(p, ox, oy, oz, dx, dy, dz, tmin, tmax, ptype, center, rot, half):
     """Entry distance of the ray into primitive ``p`` if in ``[tmin, tmax)``, else inf (no
     normal: the closest primitive's normal comes from ``_intersect`` once)."""
@@ -54,49 +68,22 @@ def _hit_t(p, ox, oy, oz, dx, dy, dz, tmin, tmax, ptype, center, rot, half):
     cy = oy - center[p, 1]
     cz = oz - center[p, 2]
     R = rot[p]
-    olx = R[0, 0] * cx + R[1, 0] * cy + R[2, 0] * cz
-    oly = R[0, 1] * cx + R[1, 1] * cy + R[2, 1] * cz
-    olz = R[0, 2] * cx + R[1, 2] * cy + R[2, 2] * cz
-    dlx = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-    dly = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-    dlz = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+    olx, oly, olz = _to_local(R, cx, cy, cz)
+    dlx, dly, dlz = _to_local(R, dx, dy, dz)
     hx = half[p, 0]
     hy = half[p, 1]
     hz = half[p, 2]
     typ = ptype[p]
     if typ == PRIM_BOX:
-        t0 = -INF
-        t1 = INF
-        if abs(dlx) < 1e-12:
-            if olx < -hx or olx > hx:
-                return INF
-        else:
-            a = (-hx - olx) / dlx
-            b = (hx - olx) / dlx
-            if a > b:
-                a, b = b, a
-            t0 = max(t0, a)
-            t1 = min(t1, b)
-        if abs(dly) < 1e-12:
-            if oly < -hy or oly > hy:
-                return INF
-        else:
-            a = (-hy - oly) / dly
-            b = (hy - oly) / dly
-            if a > b:
-                a, b = b, a
-            t0 = max(t0, a)
-            t1 = min(t1, b)
-        if abs(dlz) < 1e-12:
-            if olz < -hz or olz > hz:
-                return INF
-        else:
-            a = (-hz - olz) / dlz
-            b = (hz - olz) / dlz
-            if a > b:
-                a, b = b, a
-            t0 = max(t0, a)
-            t1 = min(t1, b)
+        t0, t1, axis, sgn, miss = _slab(olx, dlx, hx, -INF, INF, -1, 0, 0.0)
+        if miss:
+            return INF
+        t0, t1, axis, sgn, miss = _slab(oly, dly, hy, t0, t1, axis, 1, sgn)
+        if miss:
+            return INF
+        t0, t1, axis, sgn, miss = _slab(olz, dlz, hz, t0, t1, axis, 2, sgn)
+        if miss:
+            return INF
         if t0 > t1 or t0 < tmin or t0 >= tmax:
             return INF
         return t0
@@ -257,13 +244,8 @@ def render_rays(R, o, fx, fy, cx, cy, us, vs, tmax, sc, rooms, floor_alb, ceil_a
         yc = (vs[i] - cy) / fy
         for j in range(w):
             xc = (us[j] - cx) / fx
-            nrm = math.sqrt(xc * xc + yc * yc + 1.0)
-            ex = xc / nrm
-            ey = yc / nrm
+            dx, dy, dz, nrm = pixel_ray(R, xc, yc)
             ez = 1.0 / nrm
-            dx = R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez
-            dy = R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez
-            dz = R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez
             t, nx, ny, nz, a, pid = trace(o[0], o[1], o[2], dx, dy, dz, tmax, sc, rooms, floor_alb, ceil_alb,
                                           ptype, center, rot, half, albedo, fparams, gg, cell_start, cell_items, cell_z)
             z_out[i, j] = t * ez
@@ -321,10 +303,7 @@ def _prim_sdf(p, x, y, z, ptype, center, rot, half):
     cx = x - center[p, 0]
     cy = y - center[p, 1]
     cz = z - center[p, 2]
-    R = rot[p]
-    lx = R[0, 0] * cx + R[1, 0] * cy + R[2, 0] * cz
-    ly = R[0, 1] * cx + R[1, 1] * cy + R[2, 1] * cz
-    lz = R[0, 2] * cx + R[1, 2] * cy + R[2, 2] * cz
+    lx, ly, lz = _to_local(rot[p], cx, cy, cz)
     hx = half[p, 0]
     hy = half[p, 1]
     hz = half[p, 2]

@@ -18,6 +18,8 @@ import math
 import numba as nb
 import numpy as np
 
+from umereg.sim.indoor._raycast import pixel_ray
+
 EMPTY = np.int64(-1)
 _OFF = 1 << 20
 
@@ -62,14 +64,8 @@ def allocate(keys, D, W, V, count, depth, us, vs, fx, fy, cx, cy, R, t, voxel, t
             if z <= 0.0:
                 continue
             xc = (us[j] - cx) / fx
-            nrm = math.sqrt(xc * xc + yc * yc + 1.0)
+            dx, dy, dz, nrm = pixel_ray(R, xc, yc)
             r = z * nrm
-            ex = xc / nrm
-            ey = yc / nrm
-            ez = 1.0 / nrm
-            dx = R[0, 0] * ex + R[0, 1] * ey + R[0, 2] * ez
-            dy = R[1, 0] * ex + R[1, 1] * ey + R[1, 2] * ez
-            dz = R[2, 0] * ex + R[2, 1] * ey + R[2, 2] * ez
             last = EMPTY
             tt = r - trunc
             while tt <= r + trunc:
