@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	# the CPU wheel of torch lies on this machine's disk; an unpinned torch pulls a multi-GB CUDA build
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev,las,ray,graph]'
+	$(BIN)/pip install --quiet -e '.[dev,torch,las,ray,graph]'
 	# compile the numba kernels once, into their on-disk cache (else the first registration does, ~25 s)
 	$(BIN)/umereg warmup
 	touch $(STAMP)

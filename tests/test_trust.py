@@ -15,10 +15,14 @@ from umereg.trust import FEATURES, TrustModel, assess, features, load_model, mod
 # signals of a typical right answer and of a typical wrong one (outdoor: d = 0.2 m)
 RIGHT = {"score": 1.2, "score_runner_up": 0.0, "score_margin": 1.0, "agreement": 1.0, "icp_move_deg": 0.3,
          "icp_move_m": 0.2, "n_keypoints_min": 2900.0, "match_dpf_median": 0.8, "sem_points_ratio": 0.9,
-         "fitness@0.2": 0.6, "fitness@0.6": 0.85, "fitness@1": 0.9, "inlier_rmse": 0.11, "fitness_reverse": 0.6}
+         "fitness@0.2": 0.6, "fitness@0.6": 0.85, "fitness@1": 0.9, "inlier_rmse": 0.11, "fitness_reverse": 0.6,
+         "freespace_violation": 0.002, "freespace_violation_reverse": 0.003, "freespace_seen": 0.97,
+         "freespace_seen_reverse": 0.96, "tilt_deg": 0.8}
 WRONG = {"score": 0.4, "score_runner_up": 0.38, "score_margin": 0.05, "agreement": 0.1, "icp_move_deg": 6.0,
          "icp_move_m": 2.5, "n_keypoints_min": 9500.0, "match_dpf_median": 0.9, "sem_points_ratio": 0.7,
-         "fitness@0.2": 0.2, "fitness@0.6": 0.4, "fitness@1": 0.5, "inlier_rmse": 0.14, "fitness_reverse": 0.2}
+         "fitness@0.2": 0.2, "fitness@0.6": 0.4, "fitness@1": 0.5, "inlier_rmse": 0.14, "fitness_reverse": 0.2,
+         "freespace_violation": 0.12, "freespace_violation_reverse": 0.09, "freespace_seen": 0.95,
+         "freespace_seen_reverse": 0.93, "tilt_deg": 3.0}
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +57,10 @@ def test_higher_fitness_gives_higher_p(model):
     assert all(b >= a - 1e-12 for a, b in zip(pr, pr[1:])), pr
     pa = [model.probability({**WRONG, "agreement": a}, 1) for a in np.linspace(0.1, 1.0, 10)]
     assert all(b >= a - 1e-12 for a, b in zip(pa, pa[1:])), pa
+    # more of one scan in the other's free space never makes an answer more trustworthy
+    for key in ("freespace_violation", "freespace_violation_reverse"):
+        pv = [model.probability({**RIGHT, key: v}, 1) for v in np.linspace(0.0, 0.3, 10)]
+        assert all(b <= a + 1e-12 for a, b in zip(pv, pv[1:])), (key, pv)
     # a second pass never makes an answer more trustworthy
     assert model.probability(RIGHT, 2) <= model.probability(RIGHT, 1)
 
@@ -215,6 +223,9 @@ def test_fit_metrics_and_sign_bounds():
     th = choose_thresholds(p, yy)
     assert 0.0 <= th["fail"] <= th["ok"] <= 1.0
     assert np.mean(p[yy == 0] >= th["ok"]) <= 0.01
+    assert th["ok"] >= 0.99  # "ok" is ok for the answer at the threshold too (calibrated p)
+    perfect = choose_thresholds(np.array([0.1, 0.2, 0.6, 0.7]), np.array([0, 0, 1, 1.0]))
+    assert perfect == {"ok": 0.99, "fail": 0.6}  # the rule alone would accept from 0.21
 
 
 def test_fit_reproduces_shipped_coefficients(tmp_path):
@@ -240,3 +251,8 @@ def test_fit_reproduces_shipped_coefficients(tmp_path):
     np.testing.assert_allclose(new["mean"], shipped["mean"], atol=1e-9)
     assert new["thresholds"]["ok"] == shipped["thresholds"]["ok"]
     assert new["thresholds"]["fail"] == shipped["thresholds"]["fail"]
+    assert (new.get("fallback") is None) == (shipped.get("fallback") is None)
+    if shipped.get("fallback") is not None:
+        assert new["fallback"]["features"] == shipped["fallback"]["features"]
+        np.testing.assert_allclose(new["fallback"]["coef"], shipped["fallback"]["coef"], atol=1e-4)
+        assert new["fallback"]["thresholds"]["ok"] == shipped["fallback"]["thresholds"]["ok"]

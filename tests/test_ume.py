@@ -86,6 +86,22 @@ def test_dpf_nearest_matches_full_matrix():
     np.testing.assert_array_equal(ca, D.argmin(axis=0))
     np.testing.assert_allclose(rd, D.min(axis=1), atol=1e-5)
     np.testing.assert_allclose(cd, D.min(axis=0), atol=1e-5)
+    # rows only (nearest-neighbour softmax matching): the same rows, no column side
+    for precision in ("fp32", "bf16"):
+        ra2, rd2, ca2, cd2 = dpf_nearest(vs, vt, chunk_size=64, precision=precision, columns=False)
+        assert len(ca2) == len(cd2) == 0
+        assert np.mean(ra2 == ra) >= (1.0 if precision == "fp32" else 0.99)
+        np.testing.assert_allclose(rd2, D[np.arange(len(ra2)), ra2], atol=1e-4)
+
+
+def test_projection_vectors_give_the_squared_frobenius_overlap():
+    rng = np.random.default_rng(8)
+    Q1 = grassmann_bases(rng.normal(size=(20, 32, 4)))
+    Q2 = grassmann_bases(rng.normal(size=(20, 32, 4)))
+    v1, v2 = projection_vectors(Q1, np.float64), projection_vectors(Q2, np.float64)
+    direct = np.sum(np.einsum("kia,kib->kab", Q1, Q2) ** 2, axis=(1, 2))
+    np.testing.assert_allclose(np.sum(v1 * v2, axis=1), direct, atol=1e-12)
+    np.testing.assert_allclose(np.sum(v1 * v1, axis=1), 4.0, atol=1e-12)  # ||P||_F^2 = rank
 
 
 def test_bf16_shortlist_with_exact_rerank_finds_the_fp32_neighbours():

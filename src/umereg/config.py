@@ -74,9 +74,12 @@ class ColoringConfig(_Section):
 
     kind: Literal["auto", "learned", "geometric"] = "auto"
     weights: str | None = Field(None, description="path of learned weights; None = the packaged ones")
-    device: str = Field("cpu", description="torch device for the learned coloring")
+    device: str = Field("cpu", description="device of the learned coloring (cpu, or a torch device such as cuda)")
+    engine: Literal["auto", "numba", "torch"] = Field(
+        "auto", description="what runs the network: numba (CPU; needs no torch, as fast as torch here and ~1 s less "
+                            "start-up), torch (any device, bf16) or auto (numba on the CPU, torch elsewhere)")
     threads: int = Field(
-        1, ge=0, description="torch threads of the learned coloring's network (0: the registration's). One is as "
+        1, ge=0, description="torch threads of the learned coloring's network, torch engine (0: the registration's). One is as "
                              "fast as two on 2 cores (its sparse convolutions are many small ops) and, unlike two, "
                              "does not slow down 10-30x when other processes load the cores")
     geometric_scales: tuple[float, ...] = Field(
@@ -105,8 +108,14 @@ class MatchingConfig(_Section):
     first_pass_hypotheses: int = Field(1000, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
-    precision: Literal["fp32", "bf16"] = Field(
-        "bf16", description="GEMM precision of the nearest-neighbour search (bf16: shortlist, then exact fp32 re-rank)")
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="GEMM precision of the nearest-neighbour search: fp32 (exact, NumPy), bf16 (torch: "
+                            "shortlist, then exact fp32 re-rank; ~2x faster with AMX) or auto (bf16 from "
+                            "bf16_min_pairs descriptor pairs on, where it pays for torch's import; fp32 when "
+                            "torch is not installed)")
+    bf16_min_pairs: int = Field(
+        25_000_000, ge=0, description="precision=auto: source x target descriptor pairs from which bf16 is used "
+                                      "(the second pass's 10 000 x 10 000; the first pass's 3000 x 3000 stays fp32)")
 
 
 class SelectionConfig(_Section):
@@ -151,6 +160,10 @@ class RegistrationConfig(_Section):
     seed: int = 0
     n_threads: int = Field(0, ge=0, description="0 = all cores")
     min_points: int = Field(100, gt=0, description="fewer SEM points than this is an error")
+    sensor_frame: bool = Field(
+        True, description="the clouds are single-viewpoint scans in their sensor's frame (sensor at the origin, z "
+                          "up): enables the free-space signals of p_correct (umereg.freespace). Off for fused "
+                          "fragments, object scans and clouds given in a map frame")
     sem: SEMConfig = SEMConfig()
     coloring: ColoringConfig = ColoringConfig()
     keypoints: KeypointConfig = KeypointConfig()
@@ -231,12 +244,12 @@ def preset(name: str) -> RegistrationConfig:
         return RegistrationConfig(preset="outdoor")
     if name == "indoor":
         return _scaled(
-            0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50,
+            0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50, sensor_frame=False,
             **{"keypoints.first_pass": 0},  # one pass: the two-pass defaults were measured outdoors only
         )
     if name == "object":
         return _scaled(
-            0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50,
+            0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50, sensor_frame=False,
             **{"keypoints.first_pass": 0},
         )
     raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

@@ -273,6 +273,33 @@ class KDTree:
 # --------------------------------------------------------------------------- radius search
 
 
+@nb.njit(cache=True, nogil=True)
+def hash_slot(key, mask):
+    """Home slot of an int64 ``key`` in a power-of-two open-addressing table (``mask`` = size - 1)."""
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    return np.int64((h >> np.uint64(20)) & np.uint64(mask))
+
+
+@nb.njit(cache=True, nogil=True)
+def hash_table(keys):
+    """Open-addressing (linear probing) table of distinct int64 ``keys`` >= 0: ``(table_keys,
+    table_values)`` of a power-of-two size >= 2 len(keys), empty slots -1; ``table_values``
+    holds each key's row. Look up with :func:`hash_slot` and probing until the key or -1."""
+    size = 16
+    while size < 2 * len(keys):
+        size *= 2
+    table_keys = np.full(size, -1, np.int64)
+    table_vals = np.full(size, -1, np.int64)
+    mask = size - 1
+    for i in range(len(keys)):
+        s = hash_slot(keys[i], mask)
+        while table_keys[s] != -1:
+            s = (s + 1) & mask
+        table_keys[s] = keys[i]
+        table_vals[s] = i
+    return table_keys, table_vals
+
+
 @nb.njit(cache=True, inline="always")
 def _mix64(x: np.uint64) -> np.uint64:
     # splitmix64 finaliser: a fast, well-mixed hash for deterministic random subsets

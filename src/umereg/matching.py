@@ -32,11 +32,14 @@ def match(
     temperature: float = 0.05,
     chunk_size: int = 2048,
     precision: str = "fp32",
+    bf16_min_pairs: int = 25_000_000,
     rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Matches between descriptor sets given as projection vectors.
 
-    Returns ``(source_index, target_index, d_pF)`` of at most ``n`` matches.
+    ``precision``: ``fp32``, ``bf16`` or ``auto`` (bf16 when there are at least
+    ``bf16_min_pairs`` source x target pairs). Returns ``(source_index, target_index, d_pF)``
+    of at most ``n`` matches.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     if len(v_source) == 0 or len(v_target) == 0:
@@ -50,7 +53,13 @@ def match(
         d = D[rows, cols]
         order = np.argsort(d, kind="stable")[:n]
         return rows[order], cols[order], d[order]
-    row_arg, row_d, col_arg, _ = dpf_nearest(v_source, v_target, chunk_size, precision)
+    if precision == "auto":  # bf16 needs torch; without it (a torch-free install) the exact fp32 search
+        from umereg.errors import torch_available
+
+        large = len(v_source) * len(v_target) >= bf16_min_pairs
+        precision = "bf16" if large and torch_available() else "fp32"
+    row_arg, row_d, col_arg, _ = dpf_nearest(v_source, v_target, chunk_size, precision,
+                                             columns=method == "mutual_nn")
     if method == "nn_softmax":
         pick = sample_softmax(row_d, n, temperature, rng)
         return pick.astype(np.int64), row_arg[pick], row_d[pick]

@@ -27,6 +27,7 @@ Nothing here reads ground truth or semantic labels.
 from __future__ import annotations
 
 import copy
+import sys
 import threading
 import time
 import warnings
@@ -35,7 +36,6 @@ from typing import Any
 
 import numba
 import numpy as np
-import torch
 
 from umereg.sem import equalize
 from umereg.coloring.base import Coloring
@@ -61,26 +61,38 @@ from umereg.ume.descriptors import local_ume
 from umereg.ume.distance import grassmann_bases, projection_vectors
 
 
+def _loaded_torch():
+    """torch if something in this process imported it, else None: the pipeline itself never
+    imports torch (the network runs on numba; torch comes in only with a torch-engine
+    coloring or the bf16 matching of large descriptor sets, which then set its threads)."""
+    return sys.modules.get("torch")
+
+
 @contextmanager
 def _threads(n: int):
-    """Run numba and torch with ``n`` threads (0 = leave as is)."""
+    """Run numba (and torch, if loaded) with ``n`` threads (0 = leave as is)."""
     if n <= 0:
         yield
         return
-    old_nb, old_torch = numba.get_num_threads(), torch.get_num_threads()
+    torch = _loaded_torch()
+    old_nb = numba.get_num_threads()
+    old_torch = torch.get_num_threads() if torch is not None else None
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    torch.set_num_threads(n)
+    if torch is not None:
+        torch.set_num_threads(n)
     try:
         yield
     finally:
         numba.set_num_threads(old_nb)
-        torch.set_num_threads(old_torch)
+        if torch is not None and old_torch is not None:
+            torch.set_num_threads(old_torch)
 
 
 @contextmanager
 def _torch_threads(n: int):
-    """Run torch with ``n`` threads inside (0 = leave as is)."""
-    if n <= 0:
+    """Run torch (if loaded) with ``n`` threads inside (0 = leave as is)."""
+    torch = _loaded_torch()
+    if n <= 0 or torch is None:
         yield
         return
     old = torch.get_num_threads()
@@ -483,7 +495,8 @@ class Registrar:
             if m.method == "hungarian" and len(src.projections) * len(tgt.projections) > 25_000_000:
                 warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=3)
             i_s, i_t, d_pf = match(src.projections, tgt.projections, method=m.method, n=n_hypotheses,
-                                   temperature=m.temperature, chunk_size=m.chunk_size, precision=m.precision, rng=rng)
+                                   temperature=m.temperature, chunk_size=m.chunk_size, precision=m.precision,
+                                   bf16_min_pairs=m.bf16_min_pairs, rng=rng)
             if len(i_s) == 0:
                 raise DegenerateInputError("no descriptor matches: nothing to hypothesise from")
         with timer.stage("estimation"):
@@ -534,6 +547,10 @@ def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: Pr
     out.update(alignment_stats(src.icp, tgt.icp, T_local, (d, 3 * d, 1.0), n_threads))
     rev = alignment_stats(tgt.icp, src.icp, np.linalg.inv(T_local), (d,), n_threads)
     out["fitness_reverse"] = rev[f"fitness@{d:g}"]
+    from umereg.freespace import free_space
+
+    if cfg.sensor_frame:  # single-viewpoint scans, each sensor at its input frame's origin
+        out.update(free_space(src.icp.points, tgt.icp.points, T_local, -src.origin, -tgt.origin, d))
     return out
 
 

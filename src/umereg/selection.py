@@ -24,7 +24,7 @@ import numba as nb
 import numpy as np
 
 from umereg.config import SelectionConfig
-from umereg.geometry import KDTree, voxel_downsample
+from umereg.geometry import KDTree, hash_slot, hash_table, voxel_downsample
 from umereg.metrics import rre_deg, rte
 
 
@@ -51,29 +51,6 @@ def _kernel_correlation(dist, idx, f_src, f_tgt, n_per_hyp, sigma, out):
         out[h] = total / n_per_hyp
 
 
-@nb.njit(cache=True)
-def _hash_slot(key, mask):
-    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
-    return np.int64((h >> np.uint64(20)) & np.uint64(mask))
-
-
-@nb.njit(cache=True)
-def _build_hash(keys):
-    size = 1
-    while size < 2 * len(keys):
-        size *= 2
-    table_keys = np.full(size, -1, np.int64)
-    table_vals = np.zeros(size, np.int64)
-    mask = size - 1
-    for i in range(len(keys)):
-        s = _hash_slot(keys[i], mask)
-        while table_keys[s] != -1:
-            s = (s + 1) & mask
-        table_keys[s] = keys[i]
-        table_vals[s] = i
-    return table_keys, table_vals
-
-
 @nb.njit(cache=True, parallel=True)
 def _field_correlation(R, t, points, f_src, table_keys, table_vals, field, cell, lo, dims, out):
     # score of each hypothesis: mean_p f~(p) . F(cell(R p + t)); cells off the field score 0
@@ -92,7 +69,7 @@ def _field_correlation(R, t, points, f_src, table_keys, table_vals, field, cell,
             if cx < 0 or cy < 0 or cz < 0 or cx >= dims[0] or cy >= dims[1] or cz >= dims[2]:
                 continue
             key = (cx * dims[1] + cy) * dims[2] + cz
-            s = _hash_slot(key, mask)
+            s = hash_slot(key, mask)
             while table_keys[s] != -1 and table_keys[s] != key:
                 s = (s + 1) & mask
             if table_keys[s] == key:
@@ -217,7 +194,7 @@ def prepare_selection_target(points: np.ndarray, features: np.ndarray, config: S
     wf = np.ascontiguousarray(np.concatenate([ft * wt[:, None], wt[:, None]], axis=1))
     field = np.zeros((len(keys), wf.shape[1]))
     _kernel_field(dist, idx, wf, float(config.sigma), field)
-    return SelectionTarget(tgt, ft, wt, tree, field[:, :-1], field[:, -1], _build_hash(keys), lo, dims)
+    return SelectionTarget(tgt, ft, wt, tree, field[:, :-1], field[:, -1], hash_table(keys), lo, dims)
 
 
 class FeatureCorrelationScorer:

@@ -18,6 +18,12 @@ features mean the same thing for every preset; the coefficients are fitted for o
 preset (``weights/trust_<preset>.json``). A preset without a coefficients file gets
 ``(nan, "unknown")``.
 
+Some signals are *optional* (``OPTIONAL``: the free-space violations and the tilt of
+``umereg.freespace``, computed only for single-viewpoint scans): a feature whose signal is
+absent or NaN is NaN, and a coefficients file may carry a ``fallback`` model fitted on the
+same rows without those features, which then gives ``p_correct`` and the verdict (its own
+thresholds). Without a fallback a NaN feature gives ``(nan, "unknown")``.
+
 Pure numpy; this module never imports the training or benchmark code.
 """
 
@@ -34,7 +40,7 @@ import numpy as np
 
 from umereg.errors import InputError
 
-__all__ = ["FEATURES", "TrustModel", "assess", "features", "load_model", "model_path", "VERDICTS"]
+__all__ = ["FEATURES", "OPTIONAL", "TrustModel", "assess", "features", "load_model", "model_path", "VERDICTS"]
 
 VERDICTS = ("ok", "uncertain", "fail")
 UNKNOWN = "unknown"
@@ -127,6 +133,26 @@ def _f_second(s, passes, sc):  # 1 when the first pass's top hypotheses disagree
     return 1.0 if int(passes) >= 2 else 0.0
 
 
+def _optional(s, name: str) -> float:
+    v = s.get(name)
+    return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
+
+
+def _f_free(s, passes, sc):  # share of the seen source points lying in the target's free space (logit)
+    v = _optional(s, "freespace_violation")
+    return _logit(v) if math.isfinite(v) else v
+
+
+def _f_free_rev(s, passes, sc):  # the same from the target's side (logit)
+    v = _optional(s, "freespace_violation_reverse")
+    return _logit(v) if math.isfinite(v) else v
+
+
+def _f_upside_down(s, passes, sc):  # 1 when the answer turns the source's up axis below the target's horizon
+    v = _optional(s, "tilt_deg")
+    return (1.0 if v > 90.0 else 0.0) if math.isfinite(v) else v
+
+
 FEATURES: dict[str, Any] = {
     "logit_fitness": _f_fit,
     "logit_fitness_reverse": _f_fit_rev,
@@ -137,7 +163,13 @@ FEATURES: dict[str, Any] = {
     "log_icp_move_deg": _f_move_deg,
     "log_icp_move_m": _f_move_m,
     "second_pass": _f_second,
+    "logit_freespace_violation": _f_free,
+    "logit_freespace_violation_reverse": _f_free_rev,
+    "upside_down": _f_upside_down,
 }
+
+# features of signals that not every registration has (NaN when absent: see ``fallback``)
+OPTIONAL = ("logit_freespace_violation", "logit_freespace_violation_reverse", "upside_down")
 
 
 def features(signals: Mapping[str, float], passes: int, config: Any = None,
@@ -165,6 +197,7 @@ class TrustModel:
     fail: float
     preset: str = "outdoor"
     source: str = ""
+    fallback: "TrustModel | None" = None  # used when one of the features is NaN (an optional signal is absent)
 
     @staticmethod
     def from_dict(obj: Any, source: str = "<dict>") -> "TrustModel":
@@ -205,8 +238,13 @@ class TrustModel:
                 from None
         if not (math.isfinite(intercept) and 0.0 <= fail <= ok <= 1.0):
             raise bad(f"need a finite intercept and 0 <= thresholds.fail <= thresholds.ok <= 1 (got {fail}, {ok})")
+        fallback = None
+        if obj.get("fallback") is not None:
+            fallback = TrustModel.from_dict(obj["fallback"], f"{source} (fallback)")
+            if any(n in OPTIONAL for n in fallback.features):
+                raise bad(f"the fallback model must not use the optional features ({', '.join(OPTIONAL)})")
         return TrustModel(tuple(names), vecs["coef"], intercept, vecs["mean"], vecs["scale"], ok, fail,
-                          str(obj.get("preset", "outdoor")), source)
+                          str(obj.get("preset", "outdoor")), source, fallback)
 
     @staticmethod
     def load(path: str | Path) -> "TrustModel":
@@ -228,11 +266,19 @@ class TrustModel:
             z += w * (v - m) / s
         return z
 
-    def probability(self, signals: Mapping[str, float], passes: int, config: Any = None) -> float:
+    def evaluate(self, signals: Mapping[str, float], passes: int, config: Any = None) -> tuple[float, str]:
+        """``(p_correct, verdict)``; by the fallback model (and its thresholds) when a feature
+        of this one is NaN (an optional signal is absent) and there is a fallback."""
         z = self.logit(features(signals, passes, config, self.features))
         if not math.isfinite(z):
-            return float("nan")
-        return 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
+            if self.fallback is not None:
+                return self.fallback.evaluate(signals, passes, config)
+            return float("nan"), UNKNOWN
+        p = 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
+        return p, self.verdict(p)
+
+    def probability(self, signals: Mapping[str, float], passes: int, config: Any = None) -> float:
+        return self.evaluate(signals, passes, config)[0]
 
     def verdict(self, p: float) -> str:
         if not math.isfinite(p):
@@ -282,5 +328,4 @@ def assess(signals: Mapping[str, float] | None, passes: int, config: Any = None,
         model = load_model(path=model)
     if model is None:
         return float("nan"), UNKNOWN
-    p = model.probability(signals, passes, config)
-    return p, model.verdict(p)
+    return model.evaluate(signals, passes, config)

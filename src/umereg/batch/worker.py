@@ -92,11 +92,14 @@ def limit_threads(n: int) -> None:
         os.environ[var] = str(n)
     # spinning OpenMP threads slow every other process on shared cores 10-30x
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import sys
+
     import numba
-    import torch
 
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    torch.set_num_threads(n)
+    torch = sys.modules.get("torch")  # not imported: it reads OMP_NUM_THREADS when it is
+    if torch is not None:
+        torch.set_num_threads(n)
 
 
 class BatchWorker:

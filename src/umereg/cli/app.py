@@ -47,7 +47,10 @@ def err_console() -> "Console":
 
 def fail(message: str, code: int = 2) -> "typer.Exit":
     """Print a one-line error to stderr and return the Exit to raise."""
-    err_console().print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    from rich.markup import escape
+
+    # escaped: messages quote file names and commands such as pip install 'umereg[torch]'
+    err_console().print(f"[bold red]error:[/] {escape(str(message))}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
@@ -56,7 +59,9 @@ def main() -> None:
     try:
         app(standalone_mode=True)
     except UmeregError as exc:  # raised outside a command's own handler
-        err_console().print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        from rich.markup import escape
+
+        err_console().print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console().print("[bold red]error:[/] interrupted")

@@ -18,7 +18,13 @@ def train(
     set_: list[str] = typer.Option(None, "--set", help="Override a config field, e.g. --set steps=2000 --set data.n_pairs=50."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar (plain log lines instead)."),
 ) -> None:
-    """Train the coloring network on simulated LiDAR pairs with the UME losses (docs/training.md)."""
+    """Train the coloring network on simulated LiDAR or indoor pairs with the UME losses (docs/training.md)."""
+    from umereg.errors import require_torch
+
+    try:
+        require_torch("umereg train")
+    except UmeregError as exc:
+        raise fail(str(exc)) from exc
     from umereg.training.config import load_train_config
 
     try:

@@ -44,4 +44,4 @@ def make_coloring(config: ColoringConfig, preset: str = "outdoor", seed: int = 0
         return GeometricColoring(config.geometric_scales, seed=seed)
     from umereg.coloring.learned import LearnedColoring
 
-    return LearnedColoring.from_weights(weights, device=config.device)
+    return LearnedColoring.from_weights(weights, device=config.device, engine=config.engine)

@@ -60,7 +60,9 @@ def _as_points(arr: Any, path: Path) -> np.ndarray:
 
 
 def _load_pth(path: Path) -> np.ndarray:
-    import torch
+    from umereg.errors import require_torch
+
+    torch = require_torch(f"reading {path.name} (a torch .pth file)")
 
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)

@@ -2,7 +2,10 @@
 
 A run is described by one JSON file (``configs/train_outdoor.json``); every field has a
 default, unknown keys are errors. Loss weights and temperatures live in ``loss`` (the
-fields of :class:`umereg.training.losses.LossConfig`).
+fields of :class:`umereg.training.losses.LossConfig`). ``data.kind`` picks the training
+data: ``"lidar"`` (the default: simulated LiDAR pairs, ``umereg.training.data``) or
+``"indoor"`` (simulated 3DMatch-style fragment pairs, ``umereg.training.indoor_data``,
+configured by ``data.indoor``).
 """
 
 from __future__ import annotations
@@ -15,16 +18,59 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from umereg.errors import InputError
 
-__all__ = ["DataConfig", "ValidationConfig", "TrainConfig", "load_train_config"]
+__all__ = ["DataConfig", "IndoorDataConfig", "ValidationConfig", "TrainConfig", "load_train_config"]
 
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+class IndoorDataConfig(_Section):
+    """Simulated indoor fragment pairs (``data.kind = "indoor"``, ``umereg.training.indoor_data``).
+
+    Each training scene (``data.world_seeds``, all < 1000; 1000-1003 are the fixed
+    benchmark's held-out rooms) is scanned once by a hand-held walk of ``n_fragments`` x
+    ``frames_per_fragment`` depth frames (``umereg.sim.indoor.make_scene_fragments``), and
+    its pairs are drawn from the fragment pairs in the 3DMatch band (overlap above
+    ``min_overlap``) or, for a share ``lo_share``, in the 3DLoMatch band ``lo_overlap``.
+    """
+
+    n_fragments: int = Field(12, ge=2, le=200, description="fragments per scene walk")
+    frames_per_fragment: int = Field(50, ge=1, le=1000, description="depth frames fused into one fragment")
+    walk_seed: int = Field(0, ge=0, description="seed of the scanning walk (and the sensor noise) of every scene")
+    n_rooms: int | None = Field(None, ge=1, le=4, description="rooms per scene (None: drawn from the scene seed)")
+    camera: str = Field("kinect", description="umereg.sim.indoor camera preset")
+    camera_stride: int | None = Field(None, ge=1, le=16, description="override of the camera's pixel stride")
+    fusion: Literal["tsdf", "mean"] = "tsdf"
+    fragment_voxel: float = Field(0.025, gt=0, description="the simulator's fragment downsampling voxel (m)")
+    min_views: int = Field(3, ge=1, description="frames that must see a fragment voxel")
+    min_overlap: float = Field(0.3, ge=0, lt=1, description="3DMatch band: overlap in (min_overlap, 1]")
+    lo_overlap: tuple[float, float] = Field((0.1, 0.3), description="3DLoMatch band: overlap in (lo, hi]")
+    lo_share: float = Field(0.25, ge=0, le=1, description="share of pairs drawn from the 3DLoMatch band")
+    rotation: Literal["so3", "none"] = Field(
+        "so3", description="independent uniform random rotation of each fragment about its origin (redrawn every "
+                           "epoch when data.reaugment); 'none': fragments stay in their camera frames")
+    reaugment_sem: bool = Field(
+        True, description="re-augmentation re-runs SEM on the freshly rotated raw fragments (kept in the scene cache); "
+                          "False: rotate the cached SEM points and re-snap them to the rho grid, as for LiDAR pairs")
+
+    @model_validator(mode="after")
+    def _check(self) -> "IndoorDataConfig":
+        lo, hi = self.lo_overlap
+        if not (0 <= lo < hi <= 1):
+            raise ValueError(f"lo_overlap must satisfy 0 <= lo < hi <= 1, got {self.lo_overlap}")
+        from umereg.sim.indoor import CAMERAS
+
+        if self.camera.strip().lower() not in CAMERAS:
+            raise ValueError(f"unknown camera {self.camera!r}; choose one of {sorted(CAMERAS)}")
+        return self
+
+
 class DataConfig(_Section):
     """Where the training pairs come from (``umereg.training.data``)."""
 
+    kind: Literal["lidar", "indoor"] = Field(
+        "lidar", description="'lidar': simulated LiDAR pairs; 'indoor': simulated fragment pairs (data.indoor)")
     cache_dir: str = Field("runs/train_cache", description="npz cache of generated pairs (relative: to the cwd)")
     world_seeds: list[int] = Field(default_factory=lambda: list(range(0, 40)),
                                    description="simulator worlds used for training (all < 1000)")
@@ -46,14 +92,30 @@ class DataConfig(_Section):
     sem_method: Literal["range_image", "voxel", "auto", "mls"] = Field(
         "range_image", description="SEM as at inference (range_image on sensor-frame LiDAR scans)")
     voxel_size: float = Field(0.3, gt=0)
-    crop_radius: float = Field(0.0, ge=0, description="keep SEM points within this horizontal range of the sensor (0: all)")
-    reaugment: bool = Field(True, description="after the first epoch, rotate cached pairs by a fresh yaw and re-snap")
+    crop_radius: float = Field(0.0, ge=0, description="keep SEM points within this horizontal range of the sensor "
+                                                       "(indoor: within this distance of the fragment origin; 0: all)")
+    reaugment: bool = Field(True, description="after the first epoch, rotate cached pairs by a fresh yaw (indoor: a "
+                                              "fresh SO(3) rotation per cloud, data.indoor.rotation) and re-snap")
     generate_in_background: bool = Field(True, description="a worker process generates pairs while training starts")
     kitti_root: str | None = Field(None, description="mix real KITTI scans (seq 00 frames 0-5) from this root")
     kitti_share: float = Field(0.0, ge=0, le=1, description="share of steps drawn from the real KITTI pairs")
+    indoor: IndoorDataConfig | None = Field(None, description="indoor data settings (kind 'indoor'; None: defaults)")
 
     @model_validator(mode="after")
     def _check(self) -> "DataConfig":
+        if self.kind == "indoor":
+            if self.indoor is None:
+                self.indoor = IndoorDataConfig()
+            if self.sem_method == "range_image":
+                raise ValueError("data.sem_method 'range_image' needs LiDAR scans; indoor fragments use 'mls' "
+                                 "(what the indoor preset's 'auto' SEM picks for them) or 'voxel'")
+            if self.kitti_share > 0:
+                raise ValueError("kitti_share > 0 mixes real LiDAR scans into indoor data")
+            from umereg.sim.indoor.lists import HELD_OUT_SCENES
+
+            held = sorted(set(self.world_seeds + self.val_world_seeds) & set(HELD_OUT_SCENES))
+            if held:
+                raise ValueError(f"scenes {held} are the indoor benchmark's held-out rooms")
         if not self.world_seeds:
             raise ValueError("world_seeds must not be empty")
         bad = [s for s in self.world_seeds + self.val_world_seeds if s < 0 or s >= 1000]
@@ -87,6 +149,13 @@ class ValidationConfig(_Section):
     hyp_rte_m: float = Field(0.6, gt=0)
     register_overrides: dict[str, Any] = Field(default_factory=dict,
                                                description="config overrides for the validation registrations")
+    preset: str | None = Field(None, description="registration preset of the RR check (None: 'outdoor' for LiDAR "
+                                                 "data, 'indoor' for indoor data)")
+    rr_criterion: Literal["auto", "normal", "rmse"] = Field(
+        "auto", description="success of a validation registration: 'normal' = (1.5 deg, 0.6 m); 'rmse' = RMSE of the "
+                            "source points under the estimate vs GT below rmse_max (3DMatch's RR); 'auto': 'rmse' for "
+                            "indoor data, else 'normal'")
+    rmse_max: float = Field(0.2, gt=0, description="RMSE bound (m) of the 'rmse' criterion (3DMatch: 0.2 m)")
 
 
 class LossSection(_Section):
@@ -145,6 +214,17 @@ class TrainConfig(_Section):
             raise ValueError("validation.n_register must not exceed validation.n_pairs")
         if self.validation.n_pairs > self.data.n_val_pairs:
             raise ValueError("validation.n_pairs must not exceed data.n_val_pairs")
+        if self.data.kind == "indoor":
+            rho = self.data.voxel_size
+            if self.loss.radius > 40 * rho or self.loss.positive_radius > 2 * rho:
+                raise ValueError(
+                    f"loss lengths (radius {self.loss.radius} m, positive_radius {self.loss.positive_radius} m) do not "
+                    f"fit indoor data at rho {rho} m (the outdoor defaults?); see configs/train_indoor.json")
+        if self.validation.preset is not None:
+            from umereg.config import PRESETS
+
+            if self.validation.preset not in PRESETS:
+                raise ValueError(f"unknown validation.preset {self.validation.preset!r}; choose one of {sorted(PRESETS)}")
         return self
 
     def loss_config(self):

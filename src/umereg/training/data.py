@@ -19,6 +19,12 @@ re-snapped to the rho grid (cheap; the reference likewise rotates and re-voxelis
 
 Real KITTI scans (sequence 00, frames 0-5 only) can be mixed in with ``kitti_share``;
 frame 15 and every pair using it are never used (they are the real validation pairs).
+
+``data.kind = "indoor"`` replaces the LiDAR simulation by simulated 3DMatch-style fragment
+pairs (``umereg.training.indoor_data``: specs, keys, generation and the SO(3)
+re-augmentation); :func:`pair_specs`, :func:`spec_key`, :func:`generate_pair`,
+:class:`PairSource` and the generator CLI dispatch on it, and the LiDAR code paths (and
+their cache keys) are unchanged.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +92,16 @@ class TrainPair:
     tgt: np.ndarray  # (M, 3) float64
     T: np.ndarray  # (4, 4) float64 T_target_source
     key: str = ""
+    meta: dict = field(default_factory=dict)  # extra facts stored with the cached pair (indoor: the fragments)
 
 
 def pair_specs(cfg: DataConfig, split: str, n: int, seed: int) -> list[PairSpec]:
-    """``n`` deterministic pair specifications for ``split`` ("train" or "val")."""
+    """``n`` deterministic pair specifications for ``split`` ("train" or "val")
+    (:class:`PairSpec`; indoor configs: ``umereg.training.indoor_data.IndoorPairSpec``)."""
+    if getattr(cfg, "kind", "lidar") == "indoor":
+        from umereg.training.indoor_data import indoor_pair_specs
+
+        return indoor_pair_specs(cfg, split, n, seed)
     if split not in ("train", "val"):
         raise InputError(f"split must be 'train' or 'val', got {split!r}")
     worlds = cfg.world_seeds if split == "train" else cfg.val_world_seeds
@@ -153,6 +165,10 @@ def yaw_pair(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, yaw_src: float, ya
 
 def generate_pair(spec: PairSpec, cfg: DataConfig) -> TrainPair:
     """Simulate, yaw, SEM and crop one pair (deterministic in ``spec`` and ``cfg``)."""
+    if cfg.kind == "indoor":
+        from umereg.training.indoor_data import generate_indoor_pair
+
+        return generate_indoor_pair(spec, cfg, cfg.cache_dir)
     from umereg.sim import simulate_pair
 
     from umereg.sim import limit_fov
@@ -174,6 +190,10 @@ def _cfg_fingerprint(cfg: DataConfig) -> dict:
 
 
 def spec_key(spec: PairSpec, cfg: DataConfig) -> str:
+    if cfg.kind == "indoor":
+        from umereg.training.indoor_data import indoor_spec_key
+
+        return indoor_spec_key(spec, cfg)
     blob = json.dumps({"spec": spec.key_dict(), **_cfg_fingerprint(cfg)}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
@@ -204,6 +224,15 @@ class PairCache:
             return TrainPair(z["src"].astype(np.float64), z["tgt"].astype(np.float64), z["T"].astype(np.float64), key)
 
 
+def spec_from_dict(d: dict, cfg: DataConfig):
+    """The spec of ``asdict(spec)`` (background worker, cache meta) for ``cfg``'s data kind."""
+    if cfg.kind == "indoor":
+        from umereg.training.indoor_data import IndoorPairSpec
+
+        return IndoorPairSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    return PairSpec(**d)
+
+
 def _generate_worker(specs: list[dict], cfg_json: str, root: str) -> None:  # pragma: no cover - subprocess
     import torch
 
@@ -211,7 +240,7 @@ def _generate_worker(specs: list[dict], cfg_json: str, root: str) -> None:  # pr
     cfg = DataConfig.model_validate_json(cfg_json)
     cache = PairCache(root)
     for d in specs:
-        spec = PairSpec(**d)
+        spec = spec_from_dict(d, cfg)
         key = spec_key(spec, cfg)
         if cache.has(key):
             continue
@@ -220,7 +249,7 @@ def _generate_worker(specs: list[dict], cfg_json: str, root: str) -> None:  # pr
         except Exception as exc:  # noqa: BLE001 - record and go on; the trainer skips it
             (cache.root / f"{key}.failed").write_text(f"{type(exc).__name__}: {exc}\n")
             continue
-        cache.save(key, pair, {"spec": asdict(spec)})
+        cache.save(key, pair, {"spec": asdict(spec), **pair.meta})
 
 
 def kitti_pairs(root: str | os.PathLike) -> list[tuple[str, str, str, np.ndarray]]:
@@ -278,6 +307,16 @@ class PairSource:
             self._proc.join(5)
         self._proc = None
 
+    def shard(self, k: int, n_shards: int) -> list[int]:
+        """The base-list indices of shard ``k`` of ``n_shards`` (the generator CLI): every
+        ``n_shards``-th pair, or for indoor data every ``n_shards``-th scene's pairs (so no
+        two shards simulate the same scene)."""
+        if self.cfg.kind == "indoor":
+            from umereg.training.indoor_data import shard_of
+
+            return [i for i, s in enumerate(self.specs) if shard_of(s, self.cfg, self.split, n_shards) == k]
+        return list(range(k, len(self.specs), n_shards))
+
     def n_cached(self) -> int:
         return sum(self.cache.has(k) for k in self.keys)
 
@@ -299,7 +338,7 @@ class PairSource:
                     (self.cache.root / f"{key}.failed").write_text(f"{type(exc).__name__}: {exc}\n")
                     self.log(f"pair {i} ({self.specs[i]}) failed: {exc}")
                     return None
-                self.cache.save(key, p, {"spec": asdict(self.specs[i])})
+                self.cache.save(key, p, {"spec": asdict(self.specs[i]), **p.meta})
                 break
             if time.time() - t0 > timeout:
                 raise TimeoutError(f"pair {i} not generated after {timeout:.0f} s")
@@ -343,6 +382,12 @@ class PairSource:
         if p is None or epoch == 0 or not self.cfg.reaugment:
             return p
         rng = np.random.default_rng([self.seed, int(step), 0xA06])
+        if self.cfg.kind == "indoor":
+            if self.cfg.indoor.rotation == "none":
+                return p
+            from umereg.training.indoor_data import reaugment_pair
+
+            return reaugment_pair(self.specs[i], p, self.cfg, rng, p.key + f"@e{epoch}")
         ys, yt = rng.uniform(-self.cfg.yaw_deg, self.cfg.yaw_deg, 2)
         s, t, T = yaw_pair(p.src, p.tgt, p.T, float(ys), float(yt))
         rho = self.cfg.voxel_size
@@ -362,7 +407,8 @@ class PairSource:
 
 def generate_cli(argv: list[str] | None = None) -> None:  # pragma: no cover - helper entry point
     """``python -m umereg.training.data CONFIG [K/N]``: fill the cache (val, then train) in
-    this process; with ``K/N`` only the pairs i with i % N == K (run N of these at once)."""
+    this process; with ``K/N`` only the pairs i with i % N == K (run N of these at once;
+    indoor configs: the pairs of every N-th scene, see :meth:`PairSource.shard`)."""
     import sys
 
     from umereg.training.config import load_train_config
@@ -372,9 +418,11 @@ def generate_cli(argv: list[str] | None = None) -> None:  # pragma: no cover - h
         raise SystemExit("usage: python -m umereg.training.data CONFIG [K/N]")
     cfg = load_train_config(args[0])
     k, n_shards = (int(v) for v in args[1].split("/")) if len(args) > 1 else (0, 1)
+    if not 0 <= k < n_shards:
+        raise SystemExit(f"shard K/N needs 0 <= K < N, got {k}/{n_shards}")
     for split, n in (("val", cfg.data.n_val_pairs), ("train", cfg.data.n_pairs)):
         src = PairSource(cfg.data, cfg.seed, split, n, background=False, log=print)
-        for i in range(k, len(src), n_shards):
+        for i in src.shard(k, n_shards):
             t0 = time.time()
             p = src.pair(i)
             if p is not None:

@@ -299,6 +299,21 @@ class Trainer:
 
     def _weights_meta(self) -> dict[str, Any]:
         d = self.cfg.data
+        if d.kind == "indoor":
+            ind = d.indoor
+            return {
+                "voxel_size": d.voxel_size,
+                "trained_steps": int(self.step),
+                "train_config": self.cfg.name,
+                "data_kind": "indoor",
+                "preset": "indoor",
+                "sem_method": d.sem_method,
+                "camera": ind.camera,
+                "rotation": ind.rotation,
+                "n_world_seeds": len(d.world_seeds),
+                "crop_radius": d.crop_radius,
+                "descriptor_radius": self.cfg.loss.radius,
+            }
         return {
             "voxel_size": d.voxel_size,
             "trained_steps": int(self.step),
@@ -309,6 +324,16 @@ class Trainer:
             "crop_radius": d.crop_radius,
             "kitti_share": d.kitti_share,
         }
+
+    def _curve_labels(self) -> dict[str, str] | None:
+        v = self.cfg.validation
+        indoor = self.cfg.data.kind == "indoor"
+        crit = v.rr_criterion if v.rr_criterion != "auto" else ("rmse" if indoor else "normal")
+        if not indoor and crit == "normal" and v.inlier_radius == 0.6 and (v.hyp_rre_deg, v.hyp_rte_m) == (5.0, 0.6):
+            return None
+        return {"inlier_ratio": f"mutual-NN inlier ratio ({v.inlier_radius:g} m)",
+                "hyp_share": f"hypotheses within ({v.hyp_rre_deg:g} deg, {v.hyp_rte_m:g} m)",
+                "rr": f"RR (RMSE < {v.rmse_max:g} m)" if crit == "rmse" else "RR (1.5 deg, 0.6 m)"}
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict[str, Any] | None:
@@ -438,7 +463,7 @@ class Trainer:
                     if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or did_val:
                         self._checkpoint()
                         with contextlib.suppress(Exception):
-                            plot_curves(self.log.read(), self.out / "training_curves.png")
+                            plot_curves(self.log.read(), self.out / "training_curves.png", labels=self._curve_labels())
                     if cfg.max_wall_s and time.time() - self._t_session > cfg.max_wall_s:
                         stop_reason = "max_wall_s"
                         break
@@ -448,7 +473,7 @@ class Trainer:
             _restore_handlers(old_handlers)
             self._checkpoint()
             with contextlib.suppress(Exception):
-                plot_curves(self.log.read(), self.out / "training_curves.png")
+                plot_curves(self.log.read(), self.out / "training_curves.png", labels=self._curve_labels())
             self.data.close()
             if self.val is not None:
                 self.val.close()
@@ -605,9 +630,22 @@ class _ModelColoring:
         return _eval_features(self.model, p, self.voxel_size, self.dev, self.bf16)
 
 
-def register_recall(pairs, coloring, overrides: dict, seed: int = 0) -> tuple[float | None, list[dict]]:
-    """RR at normal precision (1.5 deg, 0.6 m) of ``umereg.register`` on SEM'd ``pairs``
-    (already equalised, so SEM is a plain voxel grid here unless overridden)."""
+def _rmse(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray, n_max: int = 5000) -> float:
+    """RMSE of (at most ``n_max`` seeded random) source points under ``T_est`` vs ``T_gt``
+    (the benchmark runner's ``rmse_m``; 3DMatch's RR counts RMSE < 0.2 m)."""
+    from umereg.geometry import transform_points
+
+    sub = pts if len(pts) <= n_max else pts[np.random.default_rng(0).choice(len(pts), n_max, replace=False)]
+    diff = transform_points(T_est, sub) - transform_points(T_gt, sub)
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1)))) if len(sub) else float("inf")
+
+
+def register_recall(pairs, coloring, overrides: dict, seed: int = 0, preset: str = "outdoor",
+                    criterion: str = "normal", rmse_max: float = 0.2) -> tuple[float | None, list[dict]]:
+    """RR of ``umereg.register`` with ``preset`` on SEM'd ``pairs`` (already equalised, so
+    SEM is a plain voxel grid here unless overridden): ``criterion`` "normal" = normal
+    precision (1.5 deg, 0.6 m); "rmse" = RMSE of the source points under the estimate vs
+    GT below ``rmse_max`` (3DMatch's RR)."""
     import warnings
 
     import umereg
@@ -615,18 +653,27 @@ def register_recall(pairs, coloring, overrides: dict, seed: int = 0) -> tuple[fl
 
     if not pairs:
         return None, []
+    if criterion not in ("normal", "rmse"):
+        raise InputError(f"unknown RR criterion {criterion!r}")
     ov = {"sem.method": "voxel", "seed": seed, **overrides}
     rows = []
     for p in pairs:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                res = umereg.register(p.src, p.tgt, "outdoor", coloring=coloring, **ov)
+                res = umereg.register(p.src, p.tgt, preset, coloring=coloring, **ov)
             rre, rte_m = registration_errors(res.T_target_source, p.T)
-            rows.append({"pair": p.key, "rre": float(rre), "rte": float(rte_m)})
+            row = {"pair": p.key, "rre": float(rre), "rte": float(rte_m)}
+            if criterion == "rmse":
+                row["rmse"] = _rmse(res.T_target_source, p.T, p.src)
+            rows.append(row)
         except Exception as exc:  # noqa: BLE001 - a failed registration is a miss
             rows.append({"pair": p.key, "rre": None, "rte": None, "error": f"{type(exc).__name__}: {exc}"})
-    ok = [r["rre"] is not None and r["rre"] <= NORMAL_PRECISION[0] and r["rte"] <= NORMAL_PRECISION[1] for r in rows]
+    if criterion == "rmse":
+        ok = [r.get("rmse") is not None and r["rmse"] < rmse_max for r in rows]
+    else:
+        ok = [r["rre"] is not None and r["rre"] <= NORMAL_PRECISION[0] and r["rte"] <= NORMAL_PRECISION[1]
+              for r in rows]
     return float(np.mean(ok)), rows
 
 
@@ -655,8 +702,12 @@ def validate_pairs(model, pairs, cfg: TrainConfig, dev: torch.device, bf16: bool
     rr, rows = (None, [])
     if v.n_register:
         model_eval = copy.deepcopy(model).eval()
+        indoor = cfg.data.kind == "indoor"
+        preset = v.preset or ("indoor" if indoor else "outdoor")
+        criterion = v.rr_criterion if v.rr_criterion != "auto" else ("rmse" if indoor else "normal")
         rr, rows = register_recall(pairs[: v.n_register], _ModelColoring(model_eval, rho, dev, bf16),
-                                   v.register_overrides, seed)
+                                   v.register_overrides, seed, preset=preset, criterion=criterion,
+                                   rmse_max=v.rmse_max)
     mean = lambda xs: float(np.mean(xs)) if xs else None  # noqa: E731
     return {
         "inlier_ratio": mean(irs),
@@ -673,9 +724,11 @@ def validate_pairs(model, pairs, cfg: TrainConfig, dev: torch.device, bf16: bool
 # ---------------------------------------------------------------------------- curves
 
 
-def plot_curves(records: list[dict], path: str | os.PathLike, reference: dict | None = None) -> None:
+def plot_curves(records: list[dict], path: str | os.PathLike, reference: dict | None = None,
+                labels: dict | None = None) -> None:
     """Loss (raw and smoothed) and validation curves from the JSONL records, as a PNG.
-    ``reference``: optional {"inlier_ratio", "hyp_share", "rr"} of the geometric coloring."""
+    ``reference``: optional {"inlier_ratio", "hyp_share", "rr"} of the geometric coloring;
+    ``labels``: legend texts of those keys (default: the LiDAR thresholds)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -707,9 +760,10 @@ def plot_curves(records: list[dict], path: str | os.PathLike, reference: dict | 
     ax = axes[2]
     if va:
         vs = [r["step"] for r in va]
-        for key, col, lab in (("inlier_ratio", "tab:blue", "mutual-NN inlier ratio"),
-                              ("hyp_share", "tab:orange", "hypotheses within (5 deg, 0.6 m)"),
-                              ("rr", "tab:green", "RR (1.5 deg, 0.6 m)")):
+        names = {"inlier_ratio": "mutual-NN inlier ratio", "hyp_share": "hypotheses within (5 deg, 0.6 m)",
+                 "rr": "RR (1.5 deg, 0.6 m)", **(labels or {})}
+        for key, col in (("inlier_ratio", "tab:blue"), ("hyp_share", "tab:orange"), ("rr", "tab:green")):
+            lab = names[key]
             pts = [(s, r.get(key)) for s, r in zip(vs, va) if r.get(key) is not None]
             if pts:
                 ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", color=col, label=lab)
@@ -718,7 +772,8 @@ def plot_curves(records: list[dict], path: str | os.PathLike, reference: dict | 
     ax.set_xlabel("step")
     ax.set_ylabel("%")
     ax.set_title("validation (held-out worlds)" + ("; dashed: geometric" if reference else ""))
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

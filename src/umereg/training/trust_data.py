@@ -424,49 +424,30 @@ def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, gr
 # =========================================================================== real KITTI
 
 
-def build_val_real(out: Path, seed: int, budget: _Budget, log, kitti_root: Path = KITTI_ROOT) -> None:
+def _real_problems(seed: int, kitti_root: Path = KITTI_ROOT):
+    """The val_real registration problems in build order: ``(rid, (source key, load), (target
+    key, load), T_gt or None, kind, neg_type, meta)``; a key of None marks a cloud used once
+    (not worth keeping prepared). Shared by :func:`build_val_real` and :func:`resignal`."""
     from umereg.benchmarks.synthetic import open_synthetic
     from umereg.datasets.base import read_points_file
     from umereg.datasets.kitti import read_pairs_table
     from umereg.geometry import invert_T, make_T, rotation_z, transform_points
 
-    rows = Rows(out / "val_real.jsonl")
     table = read_pairs_table(kitti_root / "pairs.txt")
     scan = lambda seq, f: read_points_file(kitti_root / "sequences" / seq / "velodyne" / f"{f}.bin")  # noqa: E731
-    reg, _ = _registrar(voxel_sem=False)
-    prep = _Prepared(reg)
     rng = np.random.default_rng([seed, 0x4EA1])
     yaws = rng.uniform(-180.0, 180.0, len(table))
 
-    def do(rid, s, t, T, kind, neg_type, meta):
-        if rid in rows.done:
-            return
-        row = _register(reg, s, t, T, part="val_real", rid=rid, kind=kind, neg_type=neg_type, group="real",
-                        meta=meta, cpu_prep=prep.take_cpu())
-        rows.write(row)
-        log(f"val_real {rid}: rre {row['rre'] if row['rre'] is None else round(row['rre'], 2)} "
-            f"fit {row['signals']['fitness@0.2']:.3f} agree {row['signals']['agreement']:.1f} ok {row['correct']} "
-            f"passes {row['passes']} cpu {row['cpu_s']:.1f} (total {budget.used:.0f})")
-
+    for seq, a, b, T in table:
+        yield (f"pair/{seq}/{a}-{b}", (("s", seq, a), lambda seq=seq, a=a: scan(seq, a)),
+               (("t", seq, b), lambda seq=seq, b=b: scan(seq, b)), T, "pair", None,
+               {"variant": "as_given", "distance_m": float(np.linalg.norm(T[:3, 3]))})
     for k, (seq, a, b, T) in enumerate(table):
-        if budget.spent():
-            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
-        s = prep.get(("s", seq, a), lambda: scan(seq, a), "source")
-        t = prep.get(("t", seq, b), lambda: scan(seq, b), "target")
-        do(f"pair/{seq}/{a}-{b}", s, t, T, "pair", None, {"variant": "as_given", "distance_m": float(np.linalg.norm(T[:3, 3]))})
-    for k, (seq, a, b, T) in enumerate(table):
-        if budget.spent():
-            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
         Y = make_T(rotation_z(float(yaws[k])), np.zeros(3))
-        rid = f"pair/{seq}/{a}-{b}/yaw{yaws[k]:.1f}"
-        if rid in rows.done:
-            continue
-        c0 = time.process_time()
-        s = reg.prepare(transform_points(Y, scan(seq, a)), name=f"{a}yaw", role="source")  # one use: not kept
-        prep.pending_cpu += time.process_time() - c0
-        t = prep.get(("t", seq, b), lambda: scan(seq, b), "target")
-        do(rid, s, t, T @ invert_T(Y), "pair", None, {"variant": "random_yaw", "yaw_deg": float(yaws[k]),
-                                                        "distance_m": float(np.linalg.norm(T[:3, 3]))})
+        yield (f"pair/{seq}/{a}-{b}/yaw{yaws[k]:.1f}",
+               (None, lambda Y=Y, seq=seq, a=a: transform_points(Y, scan(seq, a))),
+               (("t", seq, b), lambda seq=seq, b=b: scan(seq, b)), T @ invert_T(Y), "pair", None,
+               {"variant": "random_yaw", "yaw_deg": float(yaws[k]), "distance_m": float(np.linalg.norm(T[:3, 3]))})
     # ---- negatives. Every frame's position along the road: frame -> frame 0 transforms.
     to0 = {"000000": np.eye(4)}
     for seq, a, b, T in table:
@@ -482,35 +463,178 @@ def build_val_real(out: Path, seed: int, budget: _Budget, log, kitti_root: Path 
     crops = [("000015", "000000"), ("000000", "000015"), ("000005", "000003"), ("000003", "000005"),
              ("000002", "000015"), ("000015", "000003"), ("000005", "000000"), ("000001", "000004")]
     for i, (fa, fb) in enumerate(crops):
-        if budget.spent():
-            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
         # even rows: ahead-crop source vs behind-crop target; odd rows the other way round
         sa, sb = (True, False) if i % 2 == 0 else (False, True)
-        s = prep.get(("crop", fa, sa), lambda: crop(fa, sa), "source")
-        t = prep.get(("crop", fb, sb), lambda: crop(fb, sb), "target")
         T = invert_T(to0[fb]) @ to0[fa]
-        do(f"neg/cropped/{fa}{'ahead' if sa else 'behind'}/{fb}{'ahead' if sb else 'behind'}", s, t, T, "negative",
-           "cropped", {"source": fa, "target": fb, "source_part": "x0 > 22 m" if sa else "x0 < 0 m",
-                       "target_part": "x0 > 22 m" if sb else "x0 < 0 m", "gap_m": 22.0})
+        yield (f"neg/cropped/{fa}{'ahead' if sa else 'behind'}/{fb}{'ahead' if sb else 'behind'}",
+               (("crop", fa, sa), lambda fa=fa, sa=sa: crop(fa, sa)),
+               (("crop", fb, sb), lambda fb=fb, sb=sb: crop(fb, sb)),
+               T, "negative", "cropped", {"source": fa, "target": fb, "source_part": "x0 > 22 m" if sa else "x0 < 0 m",
+                                          "target_part": "x0 > 22 m" if sb else "x0 < 0 m", "gap_m": 22.0})
     M = np.diag([1.0, -1.0, 1.0, 1.0])
     for fa, fb in (("000001", "000000"), ("000015", "000000"), ("000004", "000002"), ("000000", "000005")):
-        if budget.spent():
-            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
-        s = prep.get(("mirror", fa), lambda: transform_points(M, scan(seq, fa)), "source")
-        t = prep.get(("t", seq, fb), lambda: scan(seq, fb), "target")
-        do(f"neg/mirrored/{fa}/{fb}", s, t, None, "negative", "mirrored", {"source": f"{fa} mirrored y->-y", "target": fb})
+        yield (f"neg/mirrored/{fa}/{fb}", (("mirror", fa), lambda fa=fa: transform_points(M, scan(seq, fa))),
+               (("t", seq, fb), lambda fb=fb: scan(seq, fb)), None, "negative", "mirrored",
+               {"source": f"{fa} mirrored y->-y", "target": fb})
     syn = open_synthetic("kitti")
     sp = [syn[0], syn[len(syn) // 2]]
     for i, (fa, fb) in enumerate((("000015", None), (None, "000000"), ("000002", None), (None, "000004"))):
-        if budget.spent():
-            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
         sy = sp[i // 2]
         if fa is not None:
-            s = prep.get(("s", seq, fa), lambda: scan(seq, fa), "source")
-            t = prep.get(("syn_t", sy.id), sy.load_target, "target")
-            rid, meta = f"neg/cross_domain/{fa}/synthetic:{sy.id}", {"source": fa, "target": f"synthetic_v1 kitti {sy.id}"}
+            yield (f"neg/cross_domain/{fa}/synthetic:{sy.id}", (("s", seq, fa), lambda fa=fa: scan(seq, fa)),
+                   (("syn_t", sy.id), sy.load_target), None, "negative", "cross_domain",
+                   {"source": fa, "target": f"synthetic_v1 kitti {sy.id}"})
         else:
-            s = prep.get(("syn_s", sy.id), sy.load_source, "source")
-            t = prep.get(("t", seq, fb), lambda: scan(seq, fb), "target")
-            rid, meta = f"neg/cross_domain/synthetic:{sy.id}/{fb}", {"source": f"synthetic_v1 kitti {sy.id}", "target": fb}
-        do(rid, s, t, None, "negative", "cross_domain", meta)
+            yield (f"neg/cross_domain/synthetic:{sy.id}/{fb}", (("syn_s", sy.id), sy.load_source),
+                   (("t", seq, fb), lambda fb=fb: scan(seq, fb)), None, "negative", "cross_domain",
+                   {"source": f"synthetic_v1 kitti {sy.id}", "target": fb})
+
+
+def build_val_real(out: Path, seed: int, budget: _Budget, log, kitti_root: Path = KITTI_ROOT) -> None:
+    rows = Rows(out / "val_real.jsonl")
+    reg, _ = _registrar(voxel_sem=False)
+    prep = _Prepared(reg)
+    for rid, (skey, sload), (tkey, tload), T, kind, neg_type, meta in _real_problems(seed, kitti_root):
+        if budget.spent():
+            return log(f"val_real: CPU budget spent ({budget.used:.0f} s)")
+        if rid in rows.done:
+            continue
+        if skey is None:  # one use: not kept
+            c0 = time.process_time()
+            s = reg.prepare(sload(), name=rid.split("/")[-2] + "yaw", role="source")
+            prep.pending_cpu += time.process_time() - c0
+        else:
+            s = prep.get(skey, sload, "source")
+        t = prep.get(tkey, tload, "target")
+        row = _register(reg, s, t, T, part="val_real", rid=rid, kind=kind, neg_type=neg_type, group="real",
+                        meta=meta, cpu_prep=prep.take_cpu())
+        rows.write(row)
+        log(f"val_real {rid}: rre {row['rre'] if row['rre'] is None else round(row['rre'], 2)} "
+            f"fit {row['signals']['fitness@0.2']:.3f} agree {row['signals']['agreement']:.1f} ok {row['correct']} "
+            f"passes {row['passes']} cpu {row['cpu_s']:.1f} (total {budget.used:.0f})")
+
+
+# =========================================================================== new signals on old rows
+
+
+def icp_cloud(raw: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray]:
+    """``(PreparedCloud.icp.points, PreparedCloud.origin)`` of ``raw`` as ``Registrar.prepare``
+    makes them (the SEM only for its mean, the local frame's origin), without the coloring,
+    keypoints and descriptors: what a signal of the final alignment needs."""
+    from umereg.geometry import voxel_downsample
+    from umereg.inputs import as_points
+    from umereg.sem import equalize
+
+    raw = as_points(raw)
+    origin = equalize(raw, cfg.sem, seed=cfg.seed).mean(axis=0)
+    vox, _ = voxel_downsample(raw - origin, cfg.refinement.voxel_size)
+    return np.ascontiguousarray(vox, dtype=np.float64), origin
+
+
+def _problems(part: str, rows: list[dict], log, seed: int = 0):
+    """``(row, (source key, load), (target key, load))`` for every stored row of ``part``,
+    the clouds regenerated exactly as ``build`` made them (simulated again from the row's
+    spec, read again from the lists / KITTI files). train: group by group."""
+    by_id = {r["id"]: r for r in rows}
+    if part == "train":
+        n_groups = 1 + max(int(r["group"][1:]) for r in rows)
+        for g, (members, load) in enumerate(_raw_groups(n_groups, seed, log)):
+            mine = [r for r in rows if r["group"] == f"g{g:02d}"]
+            if not mine:
+                continue
+            load()
+            by_key = {e["key"]: e for e in members}
+            for r in mine:
+                if r["kind"] == "pair":
+                    e = by_key[r["meta"]["key"]]
+                    yield r, (("s", e["key"]), lambda e=e: e["src"]), (("t", e["key"]), lambda e=e: e["tgt"])
+                else:
+                    x, y = by_key[r["meta"]["source_key"]], by_key[r["meta"]["target_key"]]
+                    yield r, (("s", x["key"]), lambda x=x: x["src"]), (("t", y["key"]), lambda y=y: y["tgt"])
+    elif part == "val_synth":
+        from umereg.benchmarks.synthetic import open_synthetic
+
+        lists = {name: {p.id: p for p in open_synthetic(name)} for name in ("kitti", "rotkitti", "lokitti")}
+        for r in rows:
+            m = r["meta"]
+            if r["kind"] == "pair":
+                a = b = lists[m["list"]][m["pair"]]
+                na = nb = m["list"]
+            else:
+                na, ia = m["source"].split("/", 1)
+                nb, ib = m["target"].split("/", 1)
+                a, b = lists[na][ia], lists[nb][ib]
+            yield r, (("s", na, a.id), a.load_source), (("t", nb, b.id), b.load_target)
+    elif part == "val_real":
+        for rid, src, tgt, *_ in _real_problems(seed):
+            if rid in by_id:
+                yield by_id[rid], src if src[0] is not None else ((rid, "s"), src[1]), tgt
+    else:
+        raise ValueError(f"resignal: no regeneration for part {part!r}")
+
+
+def resignal(rows_dir: Path, parts: Iterable[str], log, seed: int = 0, check_tol: float = 2e-3) -> dict:
+    """Add the free-space signals (``umereg.freespace``) to every stored row of ``parts``,
+    from the row's final transform ``T`` and the regenerated clouds - no registration - as
+    ``Registrar.register`` computes them (``pipeline._signals``). Every row's stored
+    ``fitness@d`` / ``fitness_reverse`` are recomputed on the same clouds as a check that the
+    clouds are the ones that were registered (rows off by more than ``check_tol`` are
+    reported and get NaN signals). Rewrites ``<part>.jsonl`` in place; returns a summary."""
+    import umereg
+    import small_gicp
+
+    from umereg.freespace import SIGNALS, free_space
+    from umereg.geometry import translation_T
+    from umereg.refinement import IcpCloud, alignment_stats
+
+    cfg = umereg.preset("outdoor")
+    d = cfg.refinement.max_correspondence
+    summary = {}
+    for part in parts:
+        path = Path(rows_dir) / f"{part}.jsonl"
+        rows = load_rows([path])
+        if not rows:
+            continue
+        c0 = time.process_time()
+        cache: dict[Any, tuple[np.ndarray, np.ndarray, IcpCloud]] = {}
+        fs_cpu, worst, bad, seen_ids = 0.0, 0.0, [], set()
+
+        def get(key, load):
+            if key not in cache:
+                pts, origin = icp_cloud(load(), cfg)
+                cloud = small_gicp.PointCloud(pts)
+                cache[key] = (pts, origin, IcpCloud(pts, cloud, small_gicp.KdTree(cloud, num_threads=1)))
+            return cache[key]
+
+        group = None
+        for r, (skey, sload), (tkey, tload) in _problems(part, rows, log, seed):
+            if part == "train" and r["group"] != group:  # a train group's clouds are not used again
+                cache.clear()
+                group = r["group"]
+            ps, os_, cs = get(skey, sload)
+            pt, ot, ct = get(tkey, tload)
+            T_local = translation_T(-ot) @ np.asarray(r["T"], dtype=np.float64) @ translation_T(os_)
+            fwd = alignment_stats(cs, ct, T_local, (d,))[f"fitness@{d:g}"]
+            rev = alignment_stats(ct, cs, np.linalg.inv(T_local), (d,))[f"fitness@{d:g}"]
+            err = max(abs(fwd - r["signals"][f"fitness@{d:g}"]), abs(rev - r["signals"]["fitness_reverse"]))
+            worst = max(worst, err)
+            f0 = time.process_time()
+            sig = free_space(ps, pt, T_local, -os_, -ot, d)
+            fs_cpu += time.process_time() - f0
+            if err > check_tol:
+                bad.append((r["id"], err))
+                sig = dict.fromkeys(SIGNALS, float("nan"))
+            r["signals"].update(sig)
+            seen_ids.add(r["id"])
+        missing = [r["id"] for r in rows if r["id"] not in seen_ids]
+        for r in rows:
+            if r["id"] not in seen_ids:
+                r["signals"].update(dict.fromkeys(SIGNALS, float("nan")))
+        tmp = path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(r, default=_json_default) + "\n" for r in rows))
+        tmp.replace(path)
+        summary[part] = {"rows": len(rows), "cpu_s": round(time.process_time() - c0, 1),
+                         "freespace_cpu_ms_per_row": round(1000 * fs_cpu / max(len(seen_ids), 1), 2),
+                         "fitness_check_max_abs_diff": worst, "off": bad, "not_regenerated": missing}
+        log(f"resignal {part}: {summary[part]}")
+    return summary

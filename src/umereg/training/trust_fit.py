@@ -2,6 +2,7 @@
 
     python -m umereg.training.trust_fit build --part train|val_synth|val_real   # umereg.training.trust_data
     python -m umereg.training.trust_fit fit      # -> src/umereg/weights/trust_outdoor.json
+    python -m umereg.training.trust_fit resignal # add signals new since a row was built (no registration)
 
 ``fit`` reads only the rows of ``training/trust/*.jsonl`` (``umereg.training.trust_data``;
 it never registers, so it can be redone at no cost): it standardises the features of
@@ -34,6 +35,7 @@ from umereg.training.trust_data import (  # noqa: F401 - the CLI's build goes th
     build_val_real,
     build_val_synth,
     load_rows,
+    resignal,
 )
 
 # =========================================================================== fit
@@ -49,9 +51,11 @@ def design(rows: list[dict], names: tuple[str, ...]) -> tuple[np.ndarray, np.nda
 
 # The direction each feature may act in (the fit bounds its coefficient's sign), so that
 # p_correct can only rise with the evidence: more points on each other, sharper, more
-# hypotheses agreeing, a larger score lead; less ICP motion, no second pass.
+# hypotheses agreeing, a larger score lead; less ICP motion, no second pass, fewer points
+# in the other scan's free space, not upside down.
 SIGNS = {"logit_fitness": 1, "logit_fitness_reverse": 1, "logit_sharpness": 1, "inlier_rmse_rel": -1,
-         "agreement": 1, "score_margin": 1, "log_icp_move_deg": -1, "log_icp_move_m": -1, "second_pass": -1}
+         "agreement": 1, "score_margin": 1, "log_icp_move_deg": -1, "log_icp_move_m": -1, "second_pass": -1,
+         "logit_freespace_violation": -1, "logit_freespace_violation_reverse": -1, "upside_down": -1}
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, lam: float, signs: list[int] | None = None, balanced: bool = False
@@ -155,14 +159,23 @@ def accepted(p: np.ndarray, y: np.ndarray, t: float) -> dict:
             "right_accepted_ci95": clopper_pearson(kr, nr)}
 
 
-def choose_thresholds(p: np.ndarray, y: np.ndarray, max_wrong: float = 0.01, max_right_failed: float = 0.01) -> dict:
-    """``ok``: the lowest threshold accepting at most ``max_wrong`` of the wrong answers;
-    ``fail``: the highest one below which at most ``max_right_failed`` of the right ones fall
-    (both on the given - cross-validated training - probabilities, rounded to 0.01)."""
+# "ok" must also mean ok for the one answer at the threshold: p_correct is calibrated, so an
+# answer at p has a 1 - p chance of being wrong (at even prior odds). A well-separating model
+# can meet the "<= 1 % of the wrong answers" rule at p ~ 0.6, where every other accepted answer
+# near the threshold is wrong: loop closure accepts on "ok", and one wrong closure bends a map.
+OK_MIN_P = 0.99
+
+
+def choose_thresholds(p: np.ndarray, y: np.ndarray, max_wrong: float = 0.01, max_right_failed: float = 0.01,
+                      ok_min_p: float = OK_MIN_P) -> dict:
+    """``ok``: the lowest threshold accepting at most ``max_wrong`` of the wrong answers, and
+    at least ``ok_min_p``; ``fail``: the highest one below which at most ``max_right_failed``
+    of the right ones fall (both on the given - cross-validated training - probabilities,
+    rounded to 0.01)."""
     wrong, right = np.sort(p[y == 0])[::-1], np.sort(p[y == 1])
     k = int(math.floor(max_wrong * len(wrong)))  # wrong answers that may be accepted
     t_ok = float(wrong[k]) + 1e-9 if k < len(wrong) else 0.0  # accept strictly above the (k+1)-th highest wrong
-    t_ok = math.ceil(t_ok * 100) / 100
+    t_ok = max(math.ceil(t_ok * 100) / 100, ok_min_p)
     j = int(math.floor(max_right_failed * len(right)))
     t_fail = float(right[j]) if j < len(right) else 1.0
     t_fail = math.floor(t_fail * 100) / 100
@@ -238,17 +251,17 @@ def _metrics(p: np.ndarray, y: np.ndarray, thresholds: dict, rows: list[dict] | 
                          for v in ("ok", "uncertain", "fail")}}}
 
 
-def fit_command(args) -> dict:
-    from umereg.trust import FEATURES, TrustModel
-
-    rows_dir = Path(args.rows)
-    train_parts = args.train.split(",")
-    train = load_rows([rows_dir / f"{p}.jsonl" for p in train_parts])
-    if not train:
-        raise SystemExit(f"no training rows under {rows_dir} (run `build --part train` first)")
-    names = tuple(args.features.split(",")) if args.features else tuple(FEATURES)
+def _fit_model(train: list[dict], names: tuple[str, ...], args) -> tuple[dict, np.ndarray, np.ndarray, list[dict], dict]:
+    """One model on ``names``: lambda by grouped 5-fold CV, the CV predictions, the fit on all
+    rows, the thresholds. Rows with a NaN feature (an optional signal absent) are left out.
+    Returns (coefficients dict, p_cv, y, the rows used, {"lambda", "cv_logloss"})."""
     X, y = design(train, names)
-    groups = np.array([str(r["meta"].get("world", r["meta"].get("world_src"))) for r in train])
+    keep = np.all(np.isfinite(X), axis=1)
+    if not keep.all():
+        print(f"fit: {int((~keep).sum())} training rows without {', '.join(names)} left out", flush=True)
+    rows = [r for r, k in zip(train, keep) if k]
+    X, y = X[keep], y[keep]
+    groups = np.array([str(r["meta"].get("world", r["meta"].get("world_src"))) for r in rows])
     signs = [SIGNS.get(n, 0) for n in names] if not args.free_signs else None
     balanced = not args.unbalanced
     cw = np.where(y == 1, len(y) / (2 * y.sum()), len(y) / (2 * (len(y) - y.sum()))) if balanced else np.ones(len(y))
@@ -270,15 +283,18 @@ def fit_command(args) -> dict:
         "features": list(names), "coef": [float(v) for v in w], "intercept": b,
         "mean": [float(v) for v in mean], "scale": [float(v) for v in scale],
         "thresholds": {**thresholds, "rule": "ok: p >= ok; fail: p < fail; else uncertain. ok = lowest threshold "
-                                              "accepting <= 1 % of the wrong answers, fail = highest leaving <= 1 % of "
+                                              f"accepting <= 1 % of the wrong answers and >= {OK_MIN_P}, fail = highest "
+                                              "leaving <= 1 % of "
                                               "the right ones below it, both on 5-fold (by world) cross-validated "
                                               "training predictions"},
         "scales": {"max_correspondence": 0.2, "agree_rre_deg": 5.0, "agree_rte_m": 2.0},
     }
-    TrustModel.from_dict(model)  # validate before writing
-    report = {"train_cv": _metrics(p_cv, y, thresholds, train), "lambda": lam, "cv_logloss": {str(k): v for k, v in cv.items()}}
-    sets = {"train (5-fold CV)": (p_cv, y)}
-    tm = TrustModel.from_dict(model)
+    return model, p_cv, y, rows, {"lambda": lam, "cv_logloss": {str(k): v for k, v in cv.items()}}
+
+
+def _held_out(tm, rows_dir: Path, thresholds: dict, sets: dict | None = None) -> dict:
+    """Metrics of the model ``tm`` on the held-out parts (and their union)."""
+    report, ps = {}, {}
     for part in ("val_synth", "val_real"):
         rows = load_rows([rows_dir / f"{part}.jsonl"])
         if not rows:
@@ -286,11 +302,43 @@ def fit_command(args) -> dict:
         pv = np.array([tm.probability(r["signals"], r["passes"]) for r in rows])
         yv = np.array([1.0 if r["correct"] else 0.0 for r in rows])
         report[part] = _metrics(pv, yv, thresholds, rows)
-        sets[{"val_synth": "held-out synthetic", "val_real": "real KITTI"}[part]] = (pv, yv)
-    if len(sets) == 3:
-        pa = np.concatenate([sets["held-out synthetic"][0], sets["real KITTI"][0]])
-        ya = np.concatenate([sets["held-out synthetic"][1], sets["real KITTI"][1]])
-        report["val_all"] = _metrics(pa, ya, thresholds)
+        ps[part] = (pv, yv)
+        if sets is not None:
+            sets[{"val_synth": "held-out synthetic", "val_real": "real KITTI"}[part]] = (pv, yv)
+    if len(ps) == 2:
+        report["val_all"] = _metrics(np.concatenate([ps["val_synth"][0], ps["val_real"][0]]),
+                                     np.concatenate([ps["val_synth"][1], ps["val_real"][1]]), thresholds)
+    return report
+
+
+def fit_command(args) -> dict:
+    from umereg.trust import FEATURES, OPTIONAL, TrustModel
+
+    rows_dir = Path(args.rows)
+    train_parts = args.train.split(",")
+    train = load_rows([rows_dir / f"{p}.jsonl" for p in train_parts])
+    if not train:
+        raise SystemExit(f"no training rows under {rows_dir} (run `build --part train` first)")
+    names = tuple(args.features.split(",")) if args.features else tuple(FEATURES)
+    model, p_cv, y, used, fit_info = _fit_model(train, names, args)
+    thresholds = {k: model["thresholds"][k] for k in ("ok", "fail")}
+    lam = fit_info["lambda"]
+    fallback_report = None
+    base = tuple(n for n in names if n not in OPTIONAL)
+    if base != names and not getattr(args, "no_fallback", False):
+        # for registrations without the optional signals: the same fit on the other features
+        fb, fb_cv, fb_y, fb_used, fb_info = _fit_model(train, base, args)
+        model["fallback"] = {k: v for k, v in fb.items() if k not in ("format", "preset", "model", "label", "prior")}
+        fb_th = {k: fb["thresholds"][k] for k in ("ok", "fail")}
+        fallback_report = {"features": list(base), **fb_info, "train_cv": _metrics(fb_cv, fb_y, fb_th, fb_used),
+                           **_held_out(TrustModel.from_dict(fb), rows_dir, fb_th)}
+    TrustModel.from_dict(model)  # validate before writing
+    report = {"train_cv": _metrics(p_cv, y, thresholds, used), **fit_info}
+    sets = {"train (5-fold CV)": (p_cv, y)}
+    tm = TrustModel.from_dict(model)
+    report.update(_held_out(tm, rows_dir, thresholds, sets))
+    if fallback_report is not None:
+        report["fallback"] = fallback_report
     counts = {}
     for part in PARTS:
         rows = load_rows([rows_dir / f"{part}.jsonl"])
@@ -325,17 +373,20 @@ def fit_command(args) -> dict:
     return report
 
 
-def _summary(report: dict) -> str:
+def _summary(report: dict, prefix: str = "") -> str:
     lines = []
     for part in ("train_cv", "val_synth", "val_real", "val_all"):
         if part not in report:
             continue
         r = report[part]
         a = r["at_ok"]
-        lines.append(f"{part:10s} n {r['n']:4d} (right {r['right']}, wrong {r['wrong']})  AUROC {r['auroc']:.4f}  "
+        lines.append(f"{prefix}{part:10s} n {r['n']:4d} (right {r['right']}, wrong {r['wrong']})  AUROC {r['auroc']:.4f}  "
                      f"ECE {r['ece10']:.4f}  at ok: wrong accepted {a['wrong_accepted']}/{a['wrong']} "
                      f"({100 * a['wrong_accepted_share']:.1f} %), right accepted {a['right_accepted']}/{a['right']} "
                      f"({100 * a['right_accepted_share']:.1f} %)  verdicts {r['verdicts']}")
+    if "fallback" in report and not prefix:
+        lines.append(f"fallback (without the optional features; lambda {report['fallback']['lambda']:g}):")
+        lines.append(_summary(report["fallback"], prefix="  "))
     return "\n".join(lines)
 
 
@@ -350,6 +401,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--groups", type=int, default=12, help="train: groups of 6 pairs + 4 negatives")
     b.add_argument("--pairs", type=int, default=40, help="val_synth: pairs from the held-out lists")
     b.add_argument("--cpu-budget", type=float, default=0.0, help="stop (between groups) after this many CPU s (0: none)")
+    rs = sub.add_parser("resignal", help="add the free-space signals to stored rows from their final transform "
+                                         "(clouds regenerated, nothing registered)")
+    rs.add_argument("--rows", default=str(ROWS_DIR))
+    rs.add_argument("--part", default="train,val_synth,val_real", help="comma-separated parts")
+    rs.add_argument("--seed", type=int, default=0, help="the seed the rows were built with")
     f = sub.add_parser("fit", help="fit the logistic regression on the rows and report")
     f.add_argument("--rows", default=str(ROWS_DIR))
     f.add_argument("--train", default="train", help="comma-separated parts to fit on (train, train_sem)")
@@ -357,6 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--features", default=None, help="comma-separated names of umereg.trust.FEATURES (default: all)")
     f.add_argument("--lam", type=float, default=None, help="L2 weight (default: by grouped 5-fold CV)")
     f.add_argument("--plot", default="docs/img/trust_reliability.png")
+    f.add_argument("--no-fallback", action="store_true",
+                   help="ship no fallback model (without the optional features) for registrations lacking them")
     f.add_argument("--free-signs", action="store_true", help="do not bound the coefficients' signs (SIGNS)")
     f.add_argument("--unbalanced", action="store_true",
                    help="weigh every row the same (default: right and wrong answers weigh the same in all, i.e. "
@@ -378,6 +436,9 @@ def main(argv: list[str] | None = None) -> int:
             build_val_real(out, args.seed, budget, log)
         log(f"{args.part}: done, {budget.used:.0f} CPU s")
         return 0
+    if args.cmd == "resignal":
+        summary = resignal(Path(args.rows), args.part.split(","), lambda msg: print(msg, flush=True), args.seed)
+        return 0 if all(not v["off"] and not v["not_regenerated"] for v in summary.values()) else 1
     report = fit_command(args)
     print(_summary(report))
     return 0
