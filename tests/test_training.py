@@ -12,7 +12,7 @@ import torch
 
 from umereg.errors import InputError
 from umereg.geometry import invert_T, make_T, rotation_z, transform_points, voxel_downsample
-from umereg.training.config import TrainConfig, load_train_config, parse_train_config
+from umereg.training.config import TrainConfig, apply_overrides, load_train_config, parse_train_config
 from umereg.training.data import PairCache, TrainPair, pair_specs, spec_key, yaw_pair
 from umereg.training.train import TRAIN_LOG_KEYS, VAL_LOG_KEYS, Trainer
 from scenes import sample_scene
@@ -51,12 +51,7 @@ def _config(tmp_path, **over) -> TrainConfig:
         "loss": {"n_keypoints": 16, "min_nn": 30, "max_nn": 150, "n_positives": 64, "radius": 2.0,
                  "negative_min_distance": 2.0},
     }
-    for k, v in over.items():
-        node = d
-        parts = k.split(".")
-        for p in parts[:-1]:
-            node = node[p]
-        node[parts[-1]] = v
+    apply_overrides(d, over)
     cfg = parse_train_config(d)
     cache = PairCache(cfg.data.cache_dir)
     pair = _tiny_pair()

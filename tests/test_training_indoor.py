@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from umereg.errors import InputError
 from umereg.geometry import transform_points
-from umereg.training.config import load_train_config, parse_train_config
+from umereg.training.config import apply_overrides, load_train_config, parse_train_config
 from umereg.training.data import PairCache, PairSource, generate_cli, generate_pair, pair_specs, spec_key
 
 RHO = 0.025
@@ -49,12 +49,7 @@ def _config_dict(cache_dir, **over) -> dict:
                  "n_positives": 64, "overlap_radius": 0.05, "radius": 0.3, "max_nn": 200, "min_nn": 50,
                  "cube_half_side": 2.5},
     }
-    for k, v in over.items():
-        node = d
-        parts = k.split(".")
-        for p in parts[:-1]:
-            node = node[p]
-        node[parts[-1]] = v
+    apply_overrides(d, over)
     return d
 
 

@@ -257,6 +257,19 @@ def parse_train_config(data: Any, source: str = "config") -> TrainConfig:
         raise InputError(f"{source}: invalid training config: {exc}") from None
 
 
+def apply_overrides(data: dict, overrides: dict[str, Any] | None) -> dict:
+    """Set dotted keys of a raw config dict in place (``{"data.n_pairs": 10}``) and return it."""
+    for key, value in (overrides or {}).items():
+        node = data
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node, dict):
+                raise InputError(f"override {key!r}: {p!r} is not a section")
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return data
+
+
 def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """Read and validate a training config; ``overrides`` = {"data.n_pairs": 10, ...}."""
     path = Path(path)
@@ -266,12 +279,4 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from None
-    for key, value in (overrides or {}).items():
-        node = data
-        parts = key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node, dict):
-                raise InputError(f"override {key!r}: {p!r} is not a section")
-            node = node.setdefault(p, {})
-        node[parts[-1]] = value
-    return parse_train_config(data, str(path))
+    return parse_train_config(apply_overrides(data, overrides), str(path))
