@@ -184,7 +184,21 @@ def test_ray_matches_local(kitti_list, inline_rows, tmp_path):
                         progress=False)
     assert summary["n_errors"] == 0
     assert summary["throughput"]["shared_clouds"] >= 1  # passed through the object store
-    assert _stable(read_rows(tmp_path / "rows.jsonl")) == _stable(inline_rows)
+    # the same answers; across processes with other BLAS thread pools the SVDs may differ in
+    # the last bit (seen on an AVX2-only CPU: T to 1e-15, the selection score to 1e-8)
+    _assert_rows_close(_stable(read_rows(tmp_path / "rows.jsonl")), _stable(inline_rows))
+
+
+def _assert_rows_close(rows, expected, rtol=1e-6, atol=1e-9):
+    assert [r["id"] for r in rows] == [r["id"] for r in expected]
+    for r, e in zip(rows, expected):
+        assert r.keys() == e.keys()
+        for k in e:
+            if isinstance(e[k], (float, list)) and e[k] is not None:
+                np.testing.assert_allclose(np.asarray(r[k], float), np.asarray(e[k], float), rtol=rtol, atol=atol,
+                                           err_msg=f"{e['id']} {k}")
+            else:
+                assert r[k] == e[k], (e["id"], k)
 
 
 def test_ray_unreachable_cluster_is_a_clear_error(kitti_list, tmp_path):
@@ -286,7 +300,7 @@ def test_killed_ray_worker_is_retried(kitti_list, inline_rows, tmp_path):
     rows = read_rows(tmp_path / "rows.jsonl")
     assert [r["index"] for r in rows] == list(range(N_PAIRS))
     assert all(r["ok"] for r in rows), [r["error"] for r in rows]  # the killed task ran again
-    assert _stable(rows) == _stable(inline_rows)
+    _assert_rows_close(_stable(rows), _stable(inline_rows))  # Ray workers: see test_ray_matches_local
     assert killed is not None, "no busy Ray worker was seen to kill"
 
 

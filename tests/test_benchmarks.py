@@ -120,7 +120,9 @@ def test_rotation_bins(layout: KittiOdometry):
         got = [p for p in pairs if p.metadata["rotation_bin"] == lab]
         assert len(got) == min(n, comp[lab]["candidates"]) == comp[lab]["real"]
         for p in got:
-            assert lo <= p.metadata["rotation_deg"] <= hi and p.metadata["distance_m"] <= 50.0
+            # binned on tr(R_j^T R_i), stored from the relative pose: equal up to round-off
+            # (a pose exactly on a bin edge came out as 89.99999999999999 on an AVX2 CPU)
+            assert lo - 1e-9 <= p.metadata["rotation_deg"] <= hi + 1e-9 and p.metadata["distance_m"] <= 50.0
     last = len(ROT_BINS) - 1
     for b in (0, last):
         assert comp[labels[b]]["candidates"] == _brute_candidates(layout, *ROT_BINS[b], b == last)

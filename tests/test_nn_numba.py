@@ -224,3 +224,20 @@ print(json.dumps({{"coloring": r.info["coloring"], "msgs": msgs}}))
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert cli.returncode != 0
     assert "umereg[torch]" in cli.stderr + cli.stdout and "Traceback" not in cli.stderr, cli.stderr
+
+
+@pytest.mark.parametrize("kind,s_in,s_out", [("sub", 1, 1), ("sub", 2, 2), ("down", 1, 2), ("up", 2, 1),
+                                            ("down", 8, 24), ("up", 24, 8)])
+def test_neighbour_tables_equal_a_brute_force_lookup(kind, s_in, s_out):
+    # the mirrored submanifold and inverted transposed tables against a dict of every site
+    from umereg.nn.forward_numba import _Coordinates, _offsets
+
+    rng = np.random.default_rng(5)
+    coords = np.unique(rng.integers(-40, 40, (3000, 3)), axis=0)
+    cm = _Coordinates(coords)
+    table = cm.table(kind, s_in, s_out)
+    q_stride, reads, sign = {"sub": (s_in, s_in, 1), "down": (s_out, s_in, 1), "up": (s_out, s_in, -1)}[kind]
+    step = s_out if kind == "up" else s_in
+    where = {tuple(c): i for i, c in enumerate(cm.coords(reads))}
+    expect = np.array([[where.get(tuple(c + sign * d * step), -1) for d in _offsets(3)] for c in cm.coords(q_stride)])
+    np.testing.assert_array_equal(table, expect)

@@ -12,7 +12,7 @@ from umereg.geometry import invert_T, make_T, rotation_z, transform_points, tran
 from umereg.metrics import registration_errors
 from scenes import sample_scene
 
-FAST = {"n_keypoints": 2500, "sem.method": "voxel", "selection.n_points": 5000}
+FAST = {"n_keypoints": 2500, "sem.method": "voxel", "selection.n_points": 5000, "keypoints.first_pass": 0}  # one pass
 
 
 def _scan_pair(yaw_deg: float, seed: int = 0):

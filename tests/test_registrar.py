@@ -27,7 +27,9 @@ def test_prepared_clouds_give_the_one_call_result(scene):
     b = reg.prepare(tgt, "target", role="target")
     assert isinstance(a, PreparedCloud) and "keypoints" in repr(a)
     first = reg.register(a, b)
+    sides = {k: id(v) for c in (a, b) for k, v in c._selection.items()}
     again = reg.register(a, b)  # lazily built selection sides are reused
+    assert sides and sides == {k: id(v) for c in (a, b) for k, v in c._selection.items()}
     for r in (first, again):
         # the same hypothesis is chosen; ICP's threaded sums may differ in the last bit
         np.testing.assert_array_equal(r.T_target_source_coarse, direct.T_target_source_coarse)
@@ -110,3 +112,33 @@ def test_two_passes_accept_an_agreed_first_answer_or_go_on(scene):
     for r in (one, two):
         rre, rte = registration_errors(r.T_target_source, T_gt)
         assert rre <= 1.5 and rte <= 0.6
+
+
+def test_the_first_pass_scores_on_its_own_smaller_selection_sides(scene):
+    src, tgt, _, reg = scene
+    over = {"keypoints.first_pass": 800, "matching.first_pass_hypotheses": 400, "selection.n_points": 3000,
+            "selection.first_pass_n_points": 1200, "selection.accept_confidence": 0.0}
+    two = Registrar(reg.config.with_overrides(**over), coloring=reg.colorings)
+    a = two.prepare(src, role="source")
+    b = two.prepare(tgt, role="target")
+    assert two.register(a, b).info["passes"] == 1
+    # the accepted first pass built only its own sides, cut to its own count
+    assert set(a._selection) == {("source", 1200)} and set(b._selection) == {("target", 1200)}
+    assert len(a.selection_source(1200).points) <= 1200 < len(a.selection_source().points) <= 3000
+    assert a.selection_source() is a.selection_source(3000)  # cached, the default count
+    assert len(b.selection_target(1200).points) <= 1200
+
+
+def test_one_thread_budget_prepares_the_clouds_one_after_the_other(scene, monkeypatch):
+    # n_threads=1: no second thread for the other cloud (the two-cloud path would start one)
+    import concurrent.futures
+
+    src, tgt, _, reg = scene
+    one = Registrar(reg.config.with_overrides(n_threads=1), coloring=reg.colorings)
+
+    def no_pool(*a, **k):
+        raise AssertionError("a thread pool was started with n_threads=1")
+
+    monkeypatch.setattr(concurrent.futures, "ThreadPoolExecutor", no_pool)
+    r = one.register(src, tgt)
+    assert r.info["n_sem"][0] > 0 and np.all(np.isfinite(r.T_target_source))

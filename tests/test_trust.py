@@ -256,3 +256,25 @@ def test_fit_reproduces_shipped_coefficients(tmp_path):
         assert new["fallback"]["features"] == shipped["fallback"]["features"]
         np.testing.assert_allclose(new["fallback"]["coef"], shipped["fallback"]["coef"], atol=1e-4)
         assert new["fallback"]["thresholds"]["ok"] == shipped["fallback"]["thresholds"]["ok"]
+
+
+def test_evaluate_scores_the_shipped_model_on_held_out_rows(tmp_path, capsys):
+    """`trust_fit evaluate` fits nothing: the shipped thresholds, the rows' own labels."""
+    import shutil
+    from pathlib import Path
+
+    from umereg.training.trust_fit import main
+
+    rows = Path(__file__).resolve().parents[1] / "training" / "trust"
+    if not (rows / "val_real.jsonl").is_file():
+        pytest.skip("training/trust/val_real.jsonl is absent")
+    shutil.copy(rows / "val_real.jsonl", tmp_path / "val_real.jsonl")
+    assert main(["evaluate", "--rows", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    assert report["thresholds"] == {"ok": _valid()["thresholds"]["ok"], "fail": _valid()["thresholds"]["fail"]}
+    r = report["val_real"]
+    assert r["n"] == r["right"] + r["wrong"] > 0 and 0.5 <= r["auroc"] <= 1.0
+    assert sum(v["right"] + v["wrong"] for v in r["verdicts"].values()) == r["n"]
+    assert "val_real" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no held-out rows"):
+        main(["evaluate", "--rows", str(tmp_path / "empty")])

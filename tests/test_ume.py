@@ -76,6 +76,7 @@ def test_dpf_symmetric_in_range_and_scale_invariant():
     assert abs(dpf(*grassmann_bases(E)) - 2.0) < 1e-9
 
 
+@pytest.mark.filterwarnings("ignore:precision bf16 on a CPU without native bf16")
 def test_dpf_nearest_matches_full_matrix():
     rng = np.random.default_rng(3)
     vs = projection_vectors(grassmann_bases(rng.normal(size=(300, 32, 4))))
@@ -104,6 +105,7 @@ def test_projection_vectors_give_the_squared_frobenius_overlap():
     np.testing.assert_allclose(np.sum(v1 * v1, axis=1), 4.0, atol=1e-12)  # ||P||_F^2 = rank
 
 
+@pytest.mark.filterwarnings("ignore:precision bf16 on a CPU without native bf16")
 def test_bf16_shortlist_with_exact_rerank_finds_the_fp32_neighbours():
     rng = np.random.default_rng(5)
     Ht = rng.normal(size=(400, 32, 4))

@@ -90,7 +90,7 @@ class ColoringConfig(_Section):
 class KeypointConfig(_Section):
     n_keypoints: int = Field(10_000, gt=0, description="random SEM points per cloud (same count both sides)")
     first_pass: int = Field(
-        3000, ge=0, description="keypoints of the first pass (0: one pass with n_keypoints); see umereg.pipeline.Registrar")
+        1500, ge=0, description="keypoints of the first pass (0: one pass with n_keypoints); see umereg.pipeline.Registrar")
 
 
 class DescriptorConfig(_Section):
@@ -105,14 +105,15 @@ class DescriptorConfig(_Section):
 class MatchingConfig(_Section):
     method: Literal["nn_softmax", "hungarian", "mutual_nn"] = "nn_softmax"
     n_hypotheses: int = Field(5000, gt=0, description="matches turned into RTUME hypotheses (second pass)")
-    first_pass_hypotheses: int = Field(1000, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
+    first_pass_hypotheses: int = Field(600, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
     precision: Literal["auto", "fp32", "bf16"] = Field(
         "auto", description="GEMM precision of the nearest-neighbour search: fp32 (exact, NumPy), bf16 (torch: "
-                            "shortlist, then exact fp32 re-rank; ~2x faster with AMX) or auto (bf16 from "
-                            "bf16_min_pairs descriptor pairs on, where it pays for torch's import; fp32 when "
-                            "torch is not installed)")
+                            "shortlist, then exact fp32 re-rank; ~2x faster with AMX, ~50x slower where the CPU "
+                            "lacks native bf16) or auto (bf16 from bf16_min_pairs descriptor pairs on, where it "
+                            "pays for torch's import, on CPUs with AVX512-BF16 / AMX; else fp32, also when torch "
+                            "is not installed)")
     bf16_min_pairs: int = Field(
         25_000_000, ge=0, description="precision=auto: source x target descriptor pairs from which bf16 is used "
                                       "(the second pass's 10 000 x 10 000; the first pass's 3000 x 3000 stays fp32)")
@@ -136,7 +137,9 @@ class SelectionConfig(_Section):
     fine_points: int = Field(
         10_000, gt=0, description="source points (of n_points) for the exact re-scoring of the refine_top best")
     first_pass_coarse_points: int = Field(1000, gt=0, description="coarse_points of the first pass")
-    first_pass_fine_points: int = Field(5000, gt=0, description="fine_points of the first pass")
+    first_pass_fine_points: int = Field(2500, gt=0, description="fine_points of the first pass")
+    first_pass_n_points: int = Field(
+        3000, gt=0, description="n_points of the first pass (its own, smaller, per-cloud preparation)")
     refine_top: int = Field(10, gt=0, description="hypotheses rescored exactly with all n_points")
     agree_rre_deg: float = Field(5.0, gt=0, description="hypotheses within this and agree_rte_m of the winner agree")
     agree_rte_m: float = Field(2.0, gt=0)
@@ -153,6 +156,11 @@ class RefinementConfig(_Section):
     )
     max_iterations: int = Field(200, gt=0)
     voxel_size: float = Field(0.3, gt=0, description="raw scans are voxelised at this size for ICP")
+    coarse_voxel_factor: float = Field(
+        1.0, ge=1.0, description="the wider stages move the source voxelised at this multiple of voxel_size "
+                                 "(1 = all stages at voxel_size; the final stage always is). 2 saves ~5 % of a "
+                                 "KITTI pair but stopped ICP at 1.6 instead of 0.6 deg on a tilted held-out "
+                                 "pair, so it is off by default (docs/timings.md)")
 
 
 class RegistrationConfig(_Section):

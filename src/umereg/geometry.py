@@ -106,7 +106,7 @@ def voxel_keys(points: np.ndarray, voxel_size: float, origin: np.ndarray | None 
     return np.floor((np.asarray(points, dtype=np.float64) - origin) / voxel_size).astype(np.int64)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _voxel_bounds(points, order, voxel_size):
     # per-axis min / max of floor(p / voxel_size) (the int64 keys of voxel_keys, origin 0)
     lo = np.full(3, np.iinfo(np.int64).max, np.int64)
@@ -122,7 +122,7 @@ def _voxel_bounds(points, order, voxel_size):
     return lo, hi
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _voxel_first(points, order, voxel_size, lo, d1, d2, tkey, tval, mask, start, count):
     """Insert flat voxel keys of rows ``start..`` (in ``order`` when given) into the hash
     map key -> first row; stops when half full (returns the next position)."""

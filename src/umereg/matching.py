@@ -53,11 +53,12 @@ def match(
         d = D[rows, cols]
         order = np.argsort(d, kind="stable")[:n]
         return rows[order], cols[order], d[order]
-    if precision == "auto":  # bf16 needs torch; without it (a torch-free install) the exact fp32 search
+    if precision == "auto":  # bf16 needs torch and a CPU that runs it natively; else the exact fp32 search
         from umereg.errors import torch_available
+        from umereg.hardware import native_bf16
 
         large = len(v_source) * len(v_target) >= bf16_min_pairs
-        precision = "bf16" if large and torch_available() else "fp32"
+        precision = "bf16" if large and native_bf16() and torch_available() else "fp32"
     row_arg, row_d, col_arg, _ = dpf_nearest(v_source, v_target, chunk_size, precision,
                                              columns=method == "mutual_nn")
     if method == "nn_softmax":

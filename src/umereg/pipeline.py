@@ -175,7 +175,7 @@ class PreparedCloud:
         self.keypoint_rank = np.zeros(0, np.int64)  # position of each (valid) keypoint in the draw
         self.descriptors = np.zeros((0, features.shape[1], 4))
         self.projections = np.zeros((0, features.shape[1] * (features.shape[1] + 1) // 2), np.float32)
-        self._selection: dict[str, SelectionSource | SelectionTarget] = {}
+        self._selection: dict[tuple[str, int], SelectionSource | SelectionTarget] = {}
         self._lock = threading.RLock()
 
     def __getstate__(self) -> dict:
@@ -227,7 +227,8 @@ class PreparedCloud:
         self.ensure_keypoints(n)
         with self._lock:
             keep = self.keypoint_rank < n
-            view = copy.copy(self)
+            view = copy.copy(self)  # (goes through __getstate__, which copies the dict: share it again)
+            view._selection, view._lock = self._selection, self._lock
             view.keypoints, view.keypoint_rank = self.keypoints[keep], self.keypoint_rank[keep]
             view.descriptors, view.projections = self.descriptors[keep], self.projections[keep]
             view._drawn = self._drawn[:n]
@@ -235,19 +236,25 @@ class PreparedCloud:
             view.config = self.config.with_overrides(**{"keypoints.n_keypoints": n})
         return view
 
-    def selection_source(self) -> SelectionSource:
-        return self._selection_side("source", prepare_selection_source, _SEL_SOURCE)
+    def selection_source(self, n_points: int | None = None) -> SelectionSource:
+        """The PC-FCHT source side on ``n_points`` points (default ``selection.n_points``)."""
+        return self._selection_side("source", prepare_selection_source, _SEL_SOURCE, n_points)
 
-    def selection_target(self) -> SelectionTarget:
-        return self._selection_side("target", prepare_selection_target, _SEL_TARGET)
+    def selection_target(self, n_points: int | None = None) -> SelectionTarget:
+        """The PC-FCHT target side on ``n_points`` points (default ``selection.n_points``)."""
+        return self._selection_side("target", prepare_selection_target, _SEL_TARGET, n_points)
 
-    def _selection_side(self, role: str, prepare, tag: int):
-        # built on first use; the dict (and the lock) are shared with every with_keypoints view
+    def _selection_side(self, role: str, prepare, tag: int, n_points: int | None):
+        # built on first use, one per (role, point count: the first pass has its own); the
+        # dict (and the lock) are shared with every with_keypoints view
+        sel = self.config.selection
+        n = int(n_points or sel.n_points)
         with self._lock:
-            side = self._selection.get(role)
+            side = self._selection.get((role, n))
             if side is None:
                 rng = np.random.default_rng([self.config.seed, tag])
-                side = self._selection[role] = prepare(self.points, self.features, self.config.selection, rng)
+                cfg = sel if n == sel.n_points else sel.model_copy(update={"n_points": n})
+                side = self._selection[(role, n)] = prepare(self.points, self.features, cfg, rng)
             return side
 
 
@@ -312,40 +319,42 @@ class Registrar:
 
     def _prepare_two(self, raws: list[np.ndarray], names: list[str], colorings: list[Coloring],
                      timers: list["_Timer"]) -> list[PreparedCloud]:
-        """Both clouds of a pair: SEM one after the other (its numba kernels use every
-        core), then both colorings at once in two threads (one torch thread each: torch
-        releases the GIL, and a single network pass barely gains from a second thread),
-        then the rest. The same clouds as two ``_prepare`` calls, in less time."""
-        eq = [self._equalize(raw, name, t) for raw, name, t in zip(raws, names, timers)]
-        threads = self.config.coloring.threads
-        if threads != 1 or len(raws) != 2:
-            feats = []
-            for (local, origin), col, t in zip(eq, colorings, timers):
-                with t.stage("coloring"), _torch_threads(threads):
-                    feats.append(self._color(local, origin, col))
-        else:
-            from concurrent.futures import ThreadPoolExecutor
+        """Both clouds of a pair, each prepared in its own thread with one numba (and torch)
+        thread, both at once: SEM, coloring, ICP index and descriptors (the numba kernels
+        and the network release the GIL). The same clouds as two ``_prepare`` calls, in
+        less time: the SEM of a scan is serial, and stage by stage with two threads each
+        the cores waited at every parallel region's barrier (-8 % per pair, measured)."""
+        # two threads only within the thread budget (n_threads, set by register as numba's)
+        if self.config.coloring.threads != 1 or len(raws) != 2 or numba.get_num_threads() < 2:
+            return [self._prepare(raw, name, col, t) for raw, name, col, t in zip(raws, names, colorings, timers)]
+        from concurrent.futures import ThreadPoolExecutor
 
-            def work(i: int) -> tuple[np.ndarray, float]:
-                t0 = time.perf_counter()
-                return self._color(eq[i][0], eq[i][1], colorings[i]), time.perf_counter() - t0
+        def work(i: int) -> tuple[PreparedCloud, dict[str, float]]:
+            numba.set_num_threads(1)  # per thread; the pool's threads end with this call
+            own = _Timer()  # this thread's wall per stage (CPU seconds are process-wide: split below)
+            local, origin = self._equalize(raws[i], names[i], own)
+            t0 = time.perf_counter()
+            with _torch_threads(1):
+                features = self._color(local, origin, colorings[i])
+            own.timings["coloring"] = time.perf_counter() - t0
+            cloud = self._finish(raws[i], names[i], local, origin, features, colorings[i], own)
+            return cloud, own.timings
 
-            if timers[0].progress is not None:
-                timers[0].progress("coloring")
-            c0, w0 = time.process_time(), time.perf_counter()
-            with _torch_threads(1), ThreadPoolExecutor(2) as pool:
-                results = list(pool.map(work, range(2)))
-            # the two ran at once: split the stage's wall and (process-wide) CPU seconds between
-            # the clouds by their own wall share, so the stage times still add up to the total
-            cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-            feats = [r[0] for r in results]
-            walls = [r[1] for r in results]
-            for t, w in zip(timers, walls):
-                share = w / max(sum(walls), 1e-12)
-                t.timings["coloring"] = t.timings.get("coloring", 0.0) + wall * share
-                t.cpu_times["coloring"] = t.cpu_times.get("coloring", 0.0) + cpu * share
-        return [self._finish(raw, name, local, origin, f, col, t)
-                for raw, name, (local, origin), f, col, t in zip(raws, names, eq, feats, colorings, timers)]
+        if timers[0].progress is not None:
+            timers[0].progress("sem")
+        c0, w0 = time.process_time(), time.perf_counter()
+        with ThreadPoolExecutor(2) as pool:
+            results = list(pool.map(work, range(2)))
+        # the two clouds ran at once: split the section's wall and (process-wide) CPU seconds
+        # between the clouds' stages by their own wall share, so stage times still add up
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        total = max(sum(sum(own.values()) for _, own in results), 1e-12)
+        for t, (cloud, own) in zip(timers, results):
+            for stage, w in own.items():
+                t.timings[stage] = t.timings.get(stage, 0.0) + wall * w / total
+                t.cpu_times[stage] = t.cpu_times.get(stage, 0.0) + cpu * w / total
+            cloud.timings, cloud.cpu_times = dict(t.timings), dict(t.cpu_times)
+        return [cloud for cloud, _ in results]
 
     def _equalize(self, raw: np.ndarray, name: str, timer: "_Timer") -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config
@@ -436,7 +445,8 @@ class Registrar:
             passes = []
             if first:
                 sel = cfg.selection.model_copy(update={"coarse_points": cfg.selection.first_pass_coarse_points,
-                                                       "fine_points": cfg.selection.first_pass_fine_points})
+                                                       "fine_points": cfg.selection.first_pass_fine_points,
+                                                       "n_points": cfg.selection.first_pass_n_points})
                 passes.append(self._pair(src.with_keypoints(first), tgt.with_keypoints(first),
                                          cfg.matching.first_pass_hypotheses, timer, n_threads, sel))
             if not passes or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence:
@@ -502,7 +512,8 @@ class Registrar:
         with timer.stage("estimation"):
             R, t = rtume(src.descriptors[i_s], tgt.descriptors[i_t], src.keypoints[i_s], tgt.keypoints[i_t])
         with timer.stage("selection"):
-            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(), tgt.selection_target(), selection)
+            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(selection.n_points),
+                                                            tgt.selection_target(selection.n_points), selection)
             chosen = select(scorer, R, t)
         return {"R": R, "t": t, "i_s": i_s, "i_t": i_t, "d_pf": d_pf, "chosen": chosen, "source": src, "target": tgt,
                 "T_local_coarse": make_T(R[chosen.best], t[chosen.best]),

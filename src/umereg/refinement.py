@@ -6,12 +6,16 @@ wider stages (1.5 m, then 0.6 m) run first, so that a hypothesis a few degrees /
 off still converges; ``coarse_correspondences=()`` gives the reference's single stage.
 
 Each cloud is voxelised and gets its kd-tree once (:func:`prepare_icp`); every stage, the
-alignment statistics and every pair the cloud takes part in reuse them.
+alignment statistics and every pair the cloud takes part in reuse them. With
+``coarse_voxel_factor`` > 1 the wider stages move the source voxelised that many times
+coarser (built once per cloud on first use): on KITTI scans that halves their cost (19 k ->
+5 k points at 0.6 m), but on one tilted held-out pair the final 0.2 m stage then started
+from a worse basin (1.6 deg instead of 0.6 deg), so the default is 1 (off).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import small_gicp
@@ -27,6 +31,18 @@ class IcpCloud:
     points: np.ndarray  # (n, 3) float64, the voxelised points
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
+    _coarser: dict = field(default_factory=dict, repr=False)  # voxel size -> small_gicp.PointCloud
+
+    def coarser(self, voxel_size: float) -> small_gicp.PointCloud:
+        """The points voxelised again at ``voxel_size`` (a source for the wide stages), cached;
+        ``voxel_size`` <= 0 gives the cloud itself."""
+        if voxel_size <= 0:
+            return self.cloud
+        c = self._coarser.get(voxel_size)
+        if c is None:  # two threads may both build it: same result, last one kept
+            pts, _ = voxel_downsample(self.points, voxel_size)
+            c = self._coarser[voxel_size] = small_gicp.PointCloud(np.ascontiguousarray(pts, dtype=np.float64))
+        return c
 
     # small_gicp's objects cannot be pickled: send the points, re-index them on arrival
     def __getstate__(self) -> dict:
@@ -36,6 +52,7 @@ class IcpCloud:
         self.points = state["points"]
         self.cloud = small_gicp.PointCloud(self.points)
         self.tree = small_gicp.KdTree(self.cloud, num_threads=1)
+        self._coarser = {}
 
 
 def prepare_icp(points: np.ndarray, voxel_size: float, n_threads: int = 1) -> IcpCloud:
@@ -59,10 +76,12 @@ def refine_prepared(
         return T0.copy()
     T = T0.copy()
     stages = [d for d in config.coarse_correspondences if d > config.max_correspondence]
-    for distance in [*stages, config.max_correspondence]:
+    coarse_voxel = config.voxel_size * config.coarse_voxel_factor if config.coarse_voxel_factor > 1.0 else 0.0
+    for i, distance in enumerate([*stages, config.max_correspondence]):
+        moving = source.coarser(coarse_voxel) if i < len(stages) else source.cloud
         result = small_gicp.align(
             target.cloud,
-            source.cloud,
+            moving,
             target.tree,
             T,
             registration_type="ICP",

@@ -118,6 +118,35 @@ def _conv(x, nbr, w, bias, residual, relu):
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def _mirror_half(nbr):
+    """Complete a submanifold table whose offsets ``k < K // 2`` are filled: the offsets are
+    symmetric (``d[K-1-k] = -d[k]``), so ``nbr[o, k] = i`` iff ``nbr[i, K-1-k] = o``; the
+    centre offset is the site itself."""
+    n, kk = nbr.shape
+    c = kk // 2
+    for o in range(n):
+        nbr[o, c] = o
+        for k in range(c):
+            i = nbr[o, k]
+            if i >= 0:
+                nbr[i, kk - 1 - k] = o
+
+
+@nb.njit(cache=True, nogil=True)
+def _invert(down, n_fine):
+    """The transposed conv's table from the strided conv's between the same two sets:
+    ``up[i, k] = o`` iff ``down[o, k] = i``."""
+    n, kk = down.shape
+    up = np.full((n_fine, kk), -1, np.int32)
+    for o in range(n):
+        for k in range(kk):
+            i = down[o, k]
+            if i >= 0:
+                up[i, k] = o
+    return up
+
+
 # --------------------------------------------------------------------------- coordinates
 
 
@@ -163,18 +192,24 @@ class _Coordinates:
         if t is not None:
             return t
         d = _offsets(3)
-        if kind == "sub":  # in = out + d * s
-            q, offs, target = stride_in, d * stride_in, stride_in
+        if kind == "sub":  # in = out + d * s: look up half the offsets, mirror the rest
+            query = self.coords(stride_in)
+            _, lo, hi, tk, tv = self._sets[stride_in]
+            h = len(d) // 2
+            t = np.full((len(query), len(d)), -1, np.int32)
+            t[:, :h] = _neighbours(query - self.lo, np.ascontiguousarray(d[:h] * stride_in), lo - self.lo,
+                                   hi - self.lo, self.mult, tk, tv)
+            _mirror_half(t)
         elif kind == "down":  # in = out + d * s_in, outputs at s_out
-            q, offs, target = stride_out, d * stride_in, stride_in
-        elif kind == "up":  # the strided conv's pairs reversed: in = out - d * s_out
-            q, offs, target = stride_out, -d * stride_out, stride_in
+            query = self.coords(stride_out)
+            self.coords(stride_in)
+            _, lo, hi, tk, tv = self._sets[stride_in]
+            t = _neighbours(query - self.lo, np.ascontiguousarray(d * stride_in), lo - self.lo, hi - self.lo,
+                            self.mult, tk, tv)
+        elif kind == "up":  # the strided conv's pairs reversed (in = out - d * s_out): no look-ups
+            t = _invert(self.table("down", stride_out, stride_in), self.n(stride_out))
         else:  # pragma: no cover - internal
             raise ValueError(kind)
-        query = self.coords(q)
-        self.coords(target)
-        _, lo, hi, tk, tv = self._sets[target]
-        t = _neighbours(query - self.lo, np.ascontiguousarray(offs), lo - self.lo, hi - self.lo, self.mult, tk, tv)
         self._maps[key] = t
         return t
 

@@ -104,7 +104,7 @@ def beams_from_ring(points: np.ndarray, ring: np.ndarray) -> BeamInfo:
 # --------------------------------------------------------------------------- from scan order
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _order_rows(P, tol_jitter, tol_back, seam_margin):
     """Azimuth and revolution count along the file order.
 
@@ -210,7 +210,7 @@ def _find_peaks(h: np.ndarray, min_sep: int) -> np.ndarray:
     return np.sort(np.array(keep, dtype=np.int64))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _assign_nearest_model(t, invd, caz, saz, c2az, s2az, coef, init, out_beam, out_res):
     # coef: (B, 6) model tan(el) = c0 + c1/d + c2 cos az + c3 sin az + c4 cos 2az + c5 sin 2az
     n = t.shape[0]
@@ -323,7 +323,7 @@ def _fill_circular(table: np.ndarray) -> np.ndarray:
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _h_scores(tt, iv, sector, pt_band, hs, lo, bin_w, nbins, n_sectors, nband):
     """For each trial offset h: per elevation band, the number of points that sit within
     +-1 bin of a local maximum (>= 2 counts) of their sector's smoothed histogram."""
@@ -359,7 +359,7 @@ def _h_scores(tt, iv, sector, pt_band, hs, lo, bin_w, nbins, n_sectors, nband):
     return scores
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _assign_beams(v, iv, s0, s1, w1, table, eb, hb, xb):
     """Nearest beam model per point: centre interpolated between sectors + own offset."""
     n = v.shape[0]

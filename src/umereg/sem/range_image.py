@@ -46,7 +46,7 @@ class Organised:
         self.n_rows = int(n_beams)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _range_elev(P):
     n = P.shape[0]
     r = np.empty(n)
@@ -58,7 +58,7 @@ def _range_elev(P):
     return r, th
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _organise(P, beam, ph, min_range, n_rows):
     """Counting sort by beam (points off every beam or nearer than min_range dropped), then
     an argsort by azimuth inside each row (cheap: rows come nearly sorted from drivers)."""
@@ -95,7 +95,7 @@ def _organise(P, beam, ph, min_range, n_rows):
 # --------------------------------------------------------------------------- numba kernels
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _nearest_into(ph, alo, ahi, blo, bhi, out):
     """For each point of row a, the index of the azimuth-nearest point of row b (circular)."""
     nb_ = bhi - blo
@@ -114,7 +114,7 @@ def _nearest_into(ph, alo, ahi, blo, bhi, out):
         out[i] = best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _vertical_neighbours(ph, row_start, n_rows):
     m = ph.shape[0]
     up = np.full(m, -1, np.int64)
@@ -137,7 +137,7 @@ def _wrap(a):
     return a
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _consistent(q_sup, t_sup, q_b, t_b, q_c, t_c, kappa, eta):
     """Does the surface through (sup, b) predict the step b -> c (1/r linear in angle t)?"""
     d_sb = t_b - t_sup
@@ -151,7 +151,7 @@ def _consistent(q_sup, t_sup, q_b, t_b, q_c, t_c, kappa, eta):
     return abs(q_c - pred) <= kappa * abs(q_c - q_b) + eta * q_c
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _edge_ok(i, j, si, sj, cross, P, r, th, ph, max_edge, max_dphi, max_dth,
              cos_steep, cos_min, kappa, eta):
     """Edge test. si / sj: the supporting point beyond i (away from j) / beyond j (-1: none).
@@ -211,7 +211,7 @@ def _row_idx(lo, n, k):
     return lo + k
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _triangulate(P, r, th, ph, row_start, n_rows, up, dn, max_edge, max_dphi, dth_factor,
                  cos_steep, cos_min, kappa, eta, min_row):
     # per row pair b, at most n_b + n_{b+1} triangles

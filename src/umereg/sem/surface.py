@@ -28,7 +28,7 @@ LIM = 1 << BITS
 # --------------------------------------------------------------------------- voxel hash set
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _finite_bounds(P):
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
@@ -81,7 +81,7 @@ def _hash(key, mask):
     return np.int64(x ^ (x >> np.uint64(33))) & mask
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hs_insert(table, key, mask):
     # table: int64 open-addressing set, -1 = empty; returns 1 when key was new
     h = _hash(key, mask)
@@ -95,7 +95,7 @@ def _hs_insert(table, key, mask):
         h = (h + 1) & mask
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hs_items(table, count):
     out = np.empty(count, np.int64)
     m = 0
@@ -106,7 +106,7 @@ def _hs_items(table, count):
     return out[:m]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _insert_keys(table, mask, keys):
     c = 0
     for k in keys:
@@ -135,7 +135,7 @@ def _key3(x, y, z, inv_rho, bx, by, bz):
     return (kx << 42) | (ky << 21) | kz
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _insert_points(table, mask, P, inv_rho, bx, by, bz):
     c = 0
     for i in range(P.shape[0]):
@@ -143,7 +143,7 @@ def _insert_points(table, mask, P, inv_rho, bx, by, bz):
     return c
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _sample_triangles(table, mask, P, tri, spacing, inv_rho, bx, by, bz, start, count):
     """Insert the voxel keys of lattice samples of triangles ``start..``.
 
@@ -277,7 +277,7 @@ def _hash2(key, sub, mask):
     return np.int64(x ^ (x >> np.uint64(33))) & mask
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _sub_insert(tab, mask, vkey, sub, qx, qy, qz, c):
     # tab: (cap, 5) int64 rows [voxel key (-1 = empty), count << 6 | sub id, sum qx, sum qy,
     # sum qz]: one 40-byte row per slot, so that an insert touches one cache line or two
@@ -300,7 +300,7 @@ def _sub_insert(tab, mask, vkey, sub, qx, qy, qz, c):
         h = (h + 1) & mask
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _reduce_points(P, start, rho, bx, by, bz, tab, mask, count):
     """Add points ``start..`` to the sub-voxel map; stops (returns the next index) when the
     map is half full so the caller can grow it."""
@@ -326,14 +326,14 @@ def _reduce_points(P, start, rho, bx, by, bz, tab, mask, count):
     return count, P.shape[0]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _regrow_sub(tab, tab2, mask2):
     for h in range(tab.shape[0]):
         if tab[h, 0] != -1:
             _sub_insert(tab2, mask2, tab[h, 0], tab[h, 1] & 63, tab[h, 2], tab[h, 3], tab[h, 4], tab[h, 1] >> 6)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _sub_items(tab, count, rho):
     """Compact the map: voxel key, sub id (the order inside the voxel) and the centroid in
     the grid's local frame (metres from the grid's base corner)."""
@@ -364,7 +364,7 @@ def _sub_items(tab, count, rho):
     return vk, sb, pos
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hs_contains(table, key, mask):
     h = _hash(key, mask)
     while True:
@@ -376,7 +376,7 @@ def _hs_contains(table, key, mask):
         h = (h + 1) & mask
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _candidates(occ, otab, omask, ctab, cmask, start, count):
     """Insert the empty 26-neighbours of occupied voxels ``start..`` into the set ``ctab``;
     stops when it is half full (returns the next index)."""
@@ -403,7 +403,7 @@ def _candidates(occ, otab, omask, ctab, cmask, start, count):
     return count, occ.shape[0]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cell_index(vk, sb, pos, f):
     """CSR of the fit points by cells of ``f`` voxels, in a fixed order inside each cell.
 
@@ -481,7 +481,7 @@ def _jrot(app, aqq, apq, arp, arq, v0p, v0q, v1p, v1q, v2p, v2q):
             c * v2p - s * v2q, s * v2p + c * v2q)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _eig3_smallest(a00, a01, a02, a11, a12, a22):
     """Smallest eigenvalue, trace and unit eigenvector of a symmetric 3x3 matrix (cyclic
     Jacobi on scalars: no allocation, no LAPACK call). Returns (lam_min, trace, nx, ny, nz)."""
@@ -513,7 +513,7 @@ def _eig3_smallest(a00, a01, a02, a11, a12, a22):
     return a22, tr, v02, v12, v22
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _group_by_cell(cand, f):
     """Candidates grouped by their cell of ``f`` voxels (hash, linear): (order, group start)."""
     n = cand.shape[0]
@@ -555,7 +555,7 @@ def _group_by_cell(cand, f):
     return order, start
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _mls_candidates(cand, rho, r, f, ctab, cid, cmask, start, fit, otab, omask,
                     max_offset, planarity, min_nn):
     """Project each candidate voxel centre onto the Gaussian-weighted plane of the fit
@@ -754,7 +754,7 @@ def _mls_keys(points: np.ndarray, grid: VoxelGrid, config, interior: tuple[int, 
 TILE_POINTS = 1_000_000
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _axis_columns(P, rho, axis, b, n_cols):
     # points per voxel column along ``axis`` (key floor(p / rho) - b)
     cnt = np.zeros(n_cols, np.int64)
@@ -763,7 +763,7 @@ def _axis_columns(P, rho, axis, b, n_cols):
     return cnt
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _slab_order(P, rho, axis, b, col_slab, n_slabs):
     """Counting sort of the points by slab: (order (N,) int64, slab start (n_slabs + 1))."""
     n = P.shape[0]
@@ -783,7 +783,7 @@ def _slab_order(P, rho, axis, b, col_slab, n_slabs):
     return order, start
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _gather_slab(P, order, i0, i1, rho, axis, b, lo, hi):
     # the points of order[i0:i1] whose column (relative to b) is in [lo, hi), copied
     m = 0

@@ -340,7 +340,11 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: 
 # =========================================================================== held-out synthetic
 
 
-def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, group_size: int = 8) -> None:
+def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, group_size: int = 8,
+                    negatives: int = 4) -> None:
+    """``negatives``: per group of ``group_size`` pairs, up to half of them same-sequence
+    clouds > 120 m apart, the rest cross-sequence (the clouds are prepared already: a
+    negative costs only the pair's matching, selection and ICP)."""
     from umereg.benchmarks.synthetic import open_synthetic
     from umereg.datasets import KittiOdometry
     from umereg.geometry import invert_T
@@ -404,8 +408,8 @@ def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, gr
                     dist = float(np.linalg.norm(T[:3, 3]))
                     if dist > FAR_M:
                         cands.append(("same_sequence_far", na, a, nb, b, T, dist))
-        picks = [c for c in cands if c[0] == "same_sequence_far"][:2]
-        picks += [c for c in cands if c[0] == "cross_sequence"][: 4 - len(picks)]
+        picks = [c for c in cands if c[0] == "same_sequence_far"][: negatives // 2]
+        picks += [c for c in cands if c[0] == "cross_sequence"][: negatives - len(picks)]
         for neg_type, na, a, nb, b, T, dist in picks:
             rid = f"neg/{neg_type}/{na}/{a.id}/{nb}/{b.id}"
             if rid in rows.done:

@@ -3,6 +3,7 @@
     python -m umereg.training.trust_fit build --part train|val_synth|val_real   # umereg.training.trust_data
     python -m umereg.training.trust_fit fit      # -> src/umereg/weights/trust_outdoor.json
     python -m umereg.training.trust_fit resignal # add signals new since a row was built (no registration)
+    python -m umereg.training.trust_fit evaluate --rows DIR   # the shipped model on rebuilt held-out rows
 
 ``fit`` reads only the rows of ``training/trust/*.jsonl`` (``umereg.training.trust_data``;
 it never registers, so it can be redone at no cost): it standardises the features of
@@ -373,6 +374,24 @@ def fit_command(args) -> dict:
     return report
 
 
+def evaluate_command(args) -> dict:
+    """The shipped (or ``--model``) coefficients and thresholds, unchanged, on the held-out
+    rows of ``--rows`` (e.g. rows rebuilt after a pipeline change): nothing is fitted."""
+    from umereg.trust import TrustModel
+
+    path = Path(args.model)
+    if not path.is_file():
+        raise SystemExit(f"no trust model {path}")
+    tm = TrustModel.load(path)
+    thresholds = {"ok": tm.ok, "fail": tm.fail}
+    report = {"model": str(path), "thresholds": thresholds, **_held_out(tm, Path(args.rows), thresholds)}
+    if len(report) == 2:
+        raise SystemExit(f"no held-out rows (val_synth.jsonl, val_real.jsonl) under {args.rows}")
+    out = Path(args.rows) / "evaluation.json"
+    out.write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
+    return report
+
+
 def _summary(report: dict, prefix: str = "") -> str:
     lines = []
     for part in ("train_cv", "val_synth", "val_real", "val_all"):
@@ -400,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--groups", type=int, default=12, help="train: groups of 6 pairs + 4 negatives")
     b.add_argument("--pairs", type=int, default=40, help="val_synth: pairs from the held-out lists")
+    b.add_argument("--negatives", type=int, default=4,
+                   help="val_synth: non-overlapping pairs per group of 8 (half far in one sequence, half across)")
     b.add_argument("--cpu-budget", type=float, default=0.0, help="stop (between groups) after this many CPU s (0: none)")
     rs = sub.add_parser("resignal", help="add the free-space signals to stored rows from their final transform "
                                          "(clouds regenerated, nothing registered)")
@@ -419,19 +440,19 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--unbalanced", action="store_true",
                    help="weigh every row the same (default: right and wrong answers weigh the same in all, i.e. "
                         "p_correct for even prior odds)")
+    ev = sub.add_parser("evaluate", help="the shipped model, unchanged, on held-out rows (nothing fitted)")
+    ev.add_argument("--rows", default=str(ROWS_DIR))
+    ev.add_argument("--model", default=str(MODEL_OUT))
     args = ap.parse_args(argv)
     args.argv = argv[1:]
     if args.cmd == "build":
-        import torch
-
-        torch.set_num_threads(1)
         log = lambda msg: print(msg, flush=True)  # noqa: E731
         budget = _Budget(args.cpu_budget)
         out = Path(args.out)
         if args.part in ("train", "train_sem"):
             build_train(out, args.groups, args.seed, budget, log, raw=args.part == "train")
         elif args.part == "val_synth":
-            build_val_synth(out, args.pairs, args.seed, budget, log)
+            build_val_synth(out, args.pairs, args.seed, budget, log, negatives=args.negatives)
         else:
             build_val_real(out, args.seed, budget, log)
         log(f"{args.part}: done, {budget.used:.0f} CPU s")
@@ -439,6 +460,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "resignal":
         summary = resignal(Path(args.rows), args.part.split(","), lambda msg: print(msg, flush=True), args.seed)
         return 0 if all(not v["off"] and not v["not_regenerated"] for v in summary.values()) else 1
+    if args.cmd == "evaluate":
+        report = evaluate_command(args)
+        print(f"{report['model']} (ok {report['thresholds']['ok']}, fail {report['thresholds']['fail']}) on {args.rows}:")
+        print(_summary(report))
+        return 0
     report = fit_command(args)
     print(_summary(report))
     return 0

@@ -72,7 +72,8 @@ def dpf_nearest(
     source (for mutual-NN matching). Ties resolve to the lowest index.
 
     ``precision="bf16"`` runs the GEMM in bfloat16 (about 5x the fp32 rate on CPUs with
-    AMX) to shortlist the ``rerank`` most similar targets of each source row, then re-ranks
+    AMX; ~50x *slower* than fp32 where the CPU lacks native bf16 and torch emulates it, see
+    :mod:`umereg.hardware`, so a warning is given there) to shortlist the ``rerank`` most similar targets of each source row, then re-ranks
     that shortlist with exact fp32 similarities: the answer differs from the fp32 search
     only where the true neighbour falls outside the bf16 shortlist (bf16 keeps 8 bits of
     mantissa: similarities near 4 are resolved to ~0.016). Column neighbours are re-scored
@@ -138,6 +139,13 @@ def _nearest_bf16(v_source, v_target, chunk_size, rerank, columns=True):
     from umereg.errors import require_torch
 
     torch = require_torch("matching with precision bf16")
+    from umereg.hardware import native_bf16
+
+    if not native_bf16():  # the GEMM below runs on the CPU
+        import warnings
+
+        warnings.warn("precision bf16 on a CPU without native bf16 (AVX512-BF16 / AMX): torch emulates it, "
+                      "~50x slower than fp32; use precision fp32 or auto", RuntimeWarning, stacklevel=3)
 
     vs32 = torch.from_numpy(np.ascontiguousarray(v_source, dtype=np.float32))
     vt32 = torch.from_numpy(np.ascontiguousarray(v_target, dtype=np.float32))
