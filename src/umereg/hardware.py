@@ -28,6 +28,19 @@ def _cpuinfo_flags(path: Path = Path("/proc/cpuinfo")) -> set[str] | None:
     return None
 
 
+def torch_cpu_bf16(torch) -> bool:
+    """torch's own probes of this CPU (AMX tiles, AVX512-BF16); False where they are missing."""
+    for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        fn = getattr(getattr(torch, "cpu", None), name, None)
+        if fn is not None:
+            try:
+                if fn():
+                    return True
+            except Exception:  # noqa: BLE001 - a failing probe means "not known to be native"
+                pass
+    return False
+
+
 @functools.lru_cache(maxsize=1)
 def native_bf16() -> bool:
     """Whether this CPU has native bf16 GEMMs (AVX512-BF16 or AMX-BF16)."""
@@ -35,13 +48,4 @@ def native_bf16() -> bool:
     if flags is not None:
         return any(f in flags for f in _BF16_FLAGS)
     torch = sys.modules.get("torch")  # elsewhere (macOS, Windows) ask torch, if it is loaded already
-    if torch is not None:
-        for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-            fn = getattr(getattr(torch, "cpu", None), name, None)
-            if fn is not None:
-                try:
-                    if fn():
-                        return True
-                except Exception:  # noqa: BLE001 - a missing probe means "not known to be native"
-                    pass
-    return False
+    return torch_cpu_bf16(torch) if torch is not None else False

@@ -40,14 +40,9 @@ def bf16_supported(device: str | torch.device = "cpu") -> bool:
     if dev.type == "cuda":
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if dev.type == "cpu":
-        cpu = torch.cpu
-        for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
-            fn = getattr(cpu, name, None)
-            if fn is not None:
-                with contextlib.suppress(Exception):
-                    if fn():
-                        return True
-        return False
+        from umereg.hardware import torch_cpu_bf16
+
+        return torch_cpu_bf16(torch)
     return False
 
 

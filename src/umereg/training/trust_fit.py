@@ -384,9 +384,10 @@ def evaluate_command(args) -> dict:
         raise SystemExit(f"no trust model {path}")
     tm = TrustModel.load(path)
     thresholds = {"ok": tm.ok, "fail": tm.fail}
-    report = {"model": str(path), "thresholds": thresholds, **_held_out(tm, Path(args.rows), thresholds)}
-    if len(report) == 2:
+    held_out = _held_out(tm, Path(args.rows), thresholds)
+    if not held_out:
         raise SystemExit(f"no held-out rows (val_synth.jsonl, val_real.jsonl) under {args.rows}")
+    report = {"model": str(path), "thresholds": thresholds, **held_out}
     out = Path(args.rows) / "evaluation.json"
     out.write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
     return report
