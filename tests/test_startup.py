@@ -88,3 +88,101 @@ def test_warmup_finds_every_kernel_module():
             expected.add(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
     assert {"umereg.geometry", "umereg.selection", "umereg.ume.descriptors"} <= expected
     assert expected == set(kernel_modules())
+
+
+def _run_probe(code: str) -> dict:
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_cython_blas_alone_keeps_numba_and_scipy_working():
+    """The CLI's start-up shortcut: numba's BLAS check passes without scipy.linalg's package
+    import, BLAS kernels still compile and run, and a later full import of scipy.linalg works."""
+    out = _run_probe(
+        "import json, sys\n"
+        "from umereg.cli.startup import load_cython_blas_alone\n"
+        "first = load_cython_blas_alone()\n"
+        "import numba, numpy as np\n"
+        "@numba.njit\n"
+        "def dot(a, b):\n"
+        "    return np.dot(a, b)\n"
+        "d = float(dot(np.arange(3.0), np.arange(3.0)))\n"
+        "after_kernel = 'scipy.linalg' in sys.modules\n"
+        "import scipy.linalg\n"
+        "from scipy.linalg import cython_blas\n"
+        "s = [round(v, 9) for v in scipy.linalg.svd(np.diag([3.0, 2.0]), compute_uv=False)]\n"
+        "print(json.dumps({'first': first, 'again': load_cython_blas_alone(), 'dot': d,\n"
+        "                  'linalg_after_kernel': after_kernel, 'svd': s,\n"
+        "                  'same_module': cython_blas is sys.modules['scipy.linalg.cython_blas']}))\n"
+    )
+    assert out == {"first": True, "again": False, "dot": 5.0, "linalg_after_kernel": False,
+                   "svd": [3.0, 2.0], "same_module": True}
+
+
+def test_cython_blas_alone_is_a_no_op_once_scipy_linalg_is_imported():
+    out = _run_probe(
+        "import json, scipy.linalg\n"
+        "from umereg.cli.startup import load_cython_blas_alone\n"
+        "print(json.dumps({'loaded': load_cython_blas_alone()}))\n"
+    )
+    assert out == {"loaded": False}
+
+
+def test_register_command_skips_scipy_linalg_and_freezes_gc(tmp_path):
+    """``umereg register`` end to end in one interpreter: the answer, no scipy.linalg package
+    import on the way (numba's BLAS check is the only one on this path), and the objects left
+    behind frozen for the exit (umereg.cli.startup)."""
+    import numpy as np
+
+    from scenes import sample_scene
+    from umereg.io import write_ply
+
+    rng = np.random.default_rng(3)
+    cloud = sample_scene(rng, 20_000)
+    write_ply(tmp_path / "a.ply", cloud)
+    write_ply(tmp_path / "b.ply", cloud)
+    out = _run_probe(
+        "import contextlib, gc, io, json, sys\n"
+        "from umereg.cli import main\n"
+        f"sys.argv = ['umereg', 'register', {str(tmp_path / 'a.ply')!r}, {str(tmp_path / 'b.ply')!r}, '--json',\n"
+        "            '--coloring', 'geometric', '--set', 'sem.method=voxel']\n"
+        "buf = io.StringIO()\n"
+        "with contextlib.redirect_stdout(buf):\n"
+        "    try:\n"
+        "        main()\n"
+        "    except SystemExit as e:\n"
+        "        code = e.code\n"
+        "r = json.loads(buf.getvalue())\n"
+        "print(json.dumps({'code': code, 't': r['transform'][0][3], 'linalg': 'scipy.linalg' in sys.modules,\n"
+        "                  'frozen': gc.get_freeze_count()}))\n"
+    )
+    assert out["code"] in (0, None)
+    assert abs(out["t"]) < 0.05  # the cloud against itself
+    assert out["linalg"] is False
+    assert out["frozen"] > 10_000
+
+
+def test_warmup_byte_compiles_stale_modules():
+    """``umereg warmup`` writes the package's .pyc files itself (imports do not where
+    PYTHONDONTWRITEBYTECODE is set), only for modules whose .pyc is missing or stale."""
+    import importlib.util
+    from pathlib import Path
+
+    import umereg.result
+    from umereg.warmup import _pyc_current, compile_bytecode
+
+    compile_bytecode()
+    source = Path(umereg.result.__file__)
+    cached = Path(importlib.util.cache_from_source(str(source)))
+    assert _pyc_current(source, cached)
+    cached.unlink()
+    assert not _pyc_current(source, cached)
+    assert compile_bytecode() == 1
+    assert _pyc_current(source, cached)
+    assert compile_bytecode() == 0
+    header = bytearray(cached.read_bytes())
+    header[8] ^= 1  # a .pyc of another source mtime: stale
+    cached.write_bytes(bytes(header))
+    assert not _pyc_current(source, cached)
+    assert compile_bytecode() == 1

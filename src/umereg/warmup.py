@@ -17,11 +17,17 @@ instead of in the user's first registration:
 The inputs go through the public API as float64 / float32 arrays, the same types the
 file readers produce, so the compiled signatures are the ones a real run asks for. A
 second run finds every kernel in the cache and only re-runs the (small) registrations.
+
+It also byte-compiles the package's own modules (``__pycache__/*.pyc``): Python writes them
+on first import, except where it may not (``PYTHONDONTWRITEBYTECODE``, a read-only install),
+and then every command compiled the ~60 modules a registration imports from source again,
+0.1-0.4 s of each ``umereg register`` on the 2-core machine (docs/timings.md).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
 import re
 import time
@@ -44,6 +50,7 @@ class WarmupReport:
     loaded: list[str] = field(default_factory=list)  # loaded from the on-disk cache
     inlined: list[str] = field(default_factory=list)  # inline="always": compiled into their callers
     unreached: list[str] = field(default_factory=list)  # not called by any warm-up step
+    bytecode: int = 0  # the package's modules byte-compiled now (0: all were up to date)
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -53,8 +60,45 @@ class WarmupReport:
             "loaded": self.loaded,
             "inlined": self.inlined,
             "unreached": self.unreached,
+            "bytecode": self.bytecode,
             "seconds": round(self.seconds, 3),
         }
+
+
+def _pyc_current(source: Path, cached: Path) -> bool:
+    """Whether ``cached`` is the ``.pyc`` Python would accept for ``source`` (the
+    timestamp-based check of its 16-byte header: magic, flags, source mtime, source size)."""
+    try:
+        with open(cached, "rb") as f:
+            head = f.read(16)
+        st = source.stat()
+    except OSError:
+        return False
+    word = lambda i: int.from_bytes(head[i : i + 4], "little")  # noqa: E731
+    return (len(head) == 16 and head[:4] == importlib.util.MAGIC_NUMBER and word(4) == 0
+            and word(8) == int(st.st_mtime) & 0xFFFFFFFF and word(12) == st.st_size & 0xFFFFFFFF)
+
+
+def compile_bytecode() -> int:
+    """Byte-compile the package's modules whose ``.pyc`` is missing or stale; how many it wrote.
+
+    Explicit, so it works where imports do not write bytecode (``PYTHONDONTWRITEBYTECODE``).
+    A folder it may not write to is skipped (0)."""
+    import py_compile
+    import umereg
+
+    root = Path(umereg.__file__).parent
+    written = 0
+    for source in sorted(root.rglob("*.py")):
+        cached = Path(importlib.util.cache_from_source(str(source)))
+        try:
+            if _pyc_current(source, cached):
+                continue
+            py_compile.compile(str(source), cfile=str(cached), doraise=True)
+            written += 1
+        except (OSError, py_compile.PyCompileError):
+            continue  # read-only or unparsable: imports compile it as before
+    return written
 
 
 def kernel_modules() -> list[str]:
@@ -193,6 +237,9 @@ def warmup(*, log: Callable[[str], None] | None = print, full: bool = True, forc
     say = log or (lambda _msg: None)
     report = WarmupReport()
     t_start = time.perf_counter()
+    report.bytecode = compile_bytecode()
+    if report.bytecode:
+        say(f"umereg warmup: byte-compiled {report.bytecode} modules of the package")
     all_kernels = kernels()
     state_path = _state_path(all_kernels)
 

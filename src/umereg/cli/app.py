@@ -8,6 +8,7 @@ are imported inside the command functions that use them.
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import traceback
@@ -56,6 +57,15 @@ def fail(message: str, code: int = 2) -> "typer.Exit":
 
 def main() -> None:
     """Console-script entry point: run the app, turn UmeregError into a one-line error."""
+    try:
+        _run()
+    finally:
+        # the interpreter's last collection would walk every object numpy / numba / the
+        # pipeline left behind (0.2-0.3 s after the answer; umereg.cli.startup): freeze them
+        gc.freeze()
+
+
+def _run() -> None:
     try:
         app(standalone_mode=True)
     except UmeregError as exc:  # raised outside a command's own handler

@@ -46,6 +46,9 @@ def register_command(
     """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame).
 
     Exit code 4: registered, but p_correct < --min-p (docs/confidence.md)."""
+    from umereg.cli.startup import load_cython_blas_alone
+
+    load_cython_blas_alone()  # before the first numba kernel: 0.13-0.3 s less start-up
     from rich.console import Console
 
     import umereg
