@@ -142,3 +142,35 @@ def test_one_thread_budget_prepares_the_clouds_one_after_the_other(scene, monkey
     monkeypatch.setattr(concurrent.futures, "ThreadPoolExecutor", no_pool)
     r = one.register(src, tgt)
     assert r.info["n_sem"][0] > 0 and np.all(np.isfinite(r.T_target_source))
+
+
+def test_a_third_pass_retries_with_more_hypotheses_and_keeps_the_better_answer(scene):
+    """When the second pass's answers disagree too, a third pass over the same keypoints with
+    more hypotheses runs, and the better-scored winner of the two counts."""
+    from umereg.geometry import make_T, translation_T
+
+    src, tgt, T_gt, reg = scene
+    # agreement boxes of 1 mm / 0.001 deg: no two hypotheses agree, so every pass is unsure
+    over = {"keypoints.first_pass": 800, "matching.first_pass_hypotheses": 200, "matching.n_hypotheses": 500,
+            "selection.agree_rre_deg": 1e-3, "selection.agree_rte_m": 1e-3}
+    three = Registrar(reg.config.with_overrides(**over, **{"matching.third_pass_hypotheses": 2500}),
+                      coloring=reg.colorings).register(src, tgt, diagnostics=True)
+    passes = three.diagnostics["passes"]
+    assert three.info["passes"] == 3 and len(passes) == 3
+    n_third = len(passes[2]["R"])
+    assert 500 < n_third <= min(2500, len(passes[1]["source"].keypoints))
+    assert three.n_hypotheses == 200 + 500 + n_third
+    winner = lambda p: float(p["chosen"].scores[p["chosen"].best])  # noqa: E731
+    assert three.score == max(winner(passes[1]), winner(passes[2]))
+    best = passes[1] if winner(passes[1]) > winner(passes[2]) else passes[2]
+    src_origin, tgt_origin = best["source"].origin, best["target"].origin
+    coarse = translation_T(tgt_origin) @ make_T(best["R"][best["chosen"].best], best["t"][best["chosen"].best]) \
+        @ translation_T(-src_origin)
+    np.testing.assert_allclose(three.T_target_source_coarse, coarse, atol=1e-9)
+    rre, rte = registration_errors(three.T_target_source, T_gt)
+    assert rre <= 1.5 and rte <= 0.6
+    # off (0), or no more hypotheses than the second pass had: two passes
+    for n in (0, 500):
+        two = Registrar(reg.config.with_overrides(**over, **{"matching.third_pass_hypotheses": n}),
+                        coloring=reg.colorings).register(src, tgt)
+        assert two.info["passes"] == 2 and two.n_hypotheses == 700

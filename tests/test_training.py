@@ -279,3 +279,21 @@ def test_sigterm_during_train_leaves_a_resumable_checkpoint(tmp_path):
                          timeout=300)
     assert res.returncode == 0, res.stderr
     assert torch.load(out / "last.pt", weights_only=False)["step"] == ck["step"] + 2
+
+
+def test_pairs_are_generated_in_the_order_a_resumed_run_needs_them(tmp_path):
+    from umereg.training.config import DataConfig
+    from umereg.training.data import PairSource
+
+    cfg = DataConfig(world_seeds=[0, 1], n_pairs=9, cache_dir=str(tmp_path))
+    src = PairSource(cfg, 0, "train", background=False)
+    assert src.need_order(0) == list(range(9))
+    for start in (3, 9, 13, 30):
+        need = src.need_order(start)
+        assert sorted(need) == list(range(9))  # every pair once
+        # the first pairs are exactly those of steps start, start + 1, ... (this epoch, then the next)
+        steps = [int(src.order(s // 9)[s % 9]) for s in range(start, start + 9)]
+        first = list(dict.fromkeys(steps))
+        assert need[:len(first)] == first
+    val = PairSource(cfg, 0, "val", 3, background=False)
+    assert val.need_order(50) == [0, 1, 2]

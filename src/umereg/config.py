@@ -106,6 +106,11 @@ class MatchingConfig(_Section):
     method: Literal["nn_softmax", "hungarian", "mutual_nn"] = "nn_softmax"
     n_hypotheses: int = Field(5000, gt=0, description="matches turned into RTUME hypotheses (second pass)")
     first_pass_hypotheses: int = Field(600, gt=0, description="hypotheses of the first pass (keypoints.first_pass)")
+    third_pass_hypotheses: int = Field(
+        10_000, ge=0, description="hypotheses of a third pass over the second pass's keypoints, run when the second "
+                                  "pass's confidence is below selection.accept_confidence and this gives more "
+                                  "hypotheses than it had (nn_softmax: at most one per source keypoint); the answer "
+                                  "is the better-scored of the two passes' winners; 0 = no third pass")
     temperature: float = Field(0.05, gt=0, description="softmax temperature on 1 - d_pF")
     chunk_size: int = Field(2048, gt=0, description="source rows per GEMM chunk of the d_pF matrix")
     precision: Literal["auto", "fp32", "bf16"] = Field(

@@ -10,8 +10,9 @@ Every random draw comes from a generator seeded by ``(config.seed, stage)``, so 
 preparation does not depend on which pair it is in, and a pair's result does not depend
 on whether its clouds were prepared beforehand.
 
-A pair runs in one or two passes (``keypoints.first_pass``): few keypoints and hypotheses
-first, all of them only when the first pass's best hypotheses disagree. The result's
+A pair runs in one to three passes (``keypoints.first_pass``): few keypoints and hypotheses
+first, all of them only when the first pass's best hypotheses disagree, and more hypotheses
+over those keypoints when the second pass's disagree too. The result's
 ``p_correct`` / ``verdict`` come from ``umereg.trust`` on the signals of the chosen answer.
 
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean
@@ -275,6 +276,9 @@ class Registrar:
     the top hypotheses agree (confidence >= ``selection.accept_confidence``) that answer
     stands, otherwise the pair is registered again with all ``n_keypoints`` keypoints and
     ``n_hypotheses`` hypotheses (descriptors of the extra keypoints are computed then).
+    When that second pass's top hypotheses disagree too, a third pass over the same
+    keypoints takes ``matching.third_pass_hypotheses`` hypotheses (by default every source
+    keypoint's match), and the better-scored winner of the second and third passes counts.
 
     ``coloring`` may be one Coloring for both clouds or a ``(source, target)`` pair (the
     oracle coloring of the tests needs one pose per cloud). ``None`` picks it from
@@ -460,8 +464,18 @@ class Registrar:
                         f"{len(t_full.keypoints)}): the clouds are too sparse or featureless for "
                         f"R = {cfg.descriptor.radius} m")
                 passes.append(self._pair(s_full, t_full, cfg.matching.n_hypotheses, timer, n_threads, cfg.selection))
-            p = passes[-1]
+                # a third pass with more hypotheses when the second's answers disagree too (only
+                # when the second was capped by n_hypotheses: else it already had every match)
+                n_second = len(passes[-1]["R"])
+                if (passes[-1]["chosen"].confidence < cfg.selection.accept_confidence
+                        and n_second >= cfg.matching.n_hypotheses
+                        and min(cfg.matching.third_pass_hypotheses, len(s_full.keypoints)) > n_second):
+                    passes.append(self._pair(s_full, t_full, cfg.matching.third_pass_hypotheses, timer, n_threads,
+                                             cfg.selection))
+                    passes[-1]["retry_of"] = passes[-2]
+            p = _answer(passes[-1])
             info["passes"] = len(passes)
+            info["answer_pass"] = next(i + 1 for i, q in enumerate(passes) if q is p)
             info["n_keypoints"] = p["n_keypoints"]
             with timer.stage("refinement"):
                 T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
@@ -525,6 +539,17 @@ class Registrar:
             diff = sorted(k for k in mine if mine[k] != theirs.get(k))
             raise InputError(f"the prepared {name} cloud was made with other settings ({', '.join(diff)}); "
                              "prepare it with this Registrar")
+
+
+def _answer(last: dict[str, Any]) -> dict[str, Any]:
+    """The pass whose answer counts: the last one, or, when it retried the pass before it with
+    more hypotheses, the better-scored of the two (they score on the same selection sides, so
+    their winners' fine scores compare)."""
+    before = last.get("retry_of")
+    if before is None:
+        return last
+    score = lambda q: float(q["chosen"].scores[q["chosen"].best])  # noqa: E731
+    return last if score(last) >= score(before) else before
 
 
 def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud, cfg: RegistrationConfig,

@@ -273,7 +273,7 @@ class PairSource:
     """
 
     def __init__(self, cfg: DataConfig, seed: int, split: str = "train", n: int | None = None,
-                 background: bool | None = None, log=None):
+                 background: bool | None = None, log=None, start_step: int = 0):
         self.cfg = cfg
         self.seed = int(seed)
         self.split = split
@@ -284,7 +284,9 @@ class PairSource:
         self.log = log or (lambda msg: None)
         self._proc = None
         bg = cfg.generate_in_background if background is None else background
-        missing = [asdict(s) for s, k in zip(self.specs, self.keys) if not self.cache.has(k)]
+        # the background worker makes the missing pairs in the order the run needs them from
+        # start_step on (a run resumed on a fresh machine would otherwise wait for most of the cache)
+        missing = [asdict(self.specs[i]) for i in self.need_order(start_step) if not self.cache.has(self.keys[i])]
         if bg and missing:
             ctx = mp.get_context("spawn")
             self._proc = ctx.Process(target=_generate_worker, args=(missing, cfg.model_dump_json(), str(self.cache.root)),
@@ -351,6 +353,22 @@ class PairSource:
             return np.arange(n)
         return np.random.default_rng([self.seed, int(epoch), 0x0DE7]).permutation(n)
 
+    def need_order(self, start_step: int = 0) -> list[int]:
+        """Every base-list index once, in the order steps ``start_step, start_step + 1, ...``
+        first use them (the rest of this epoch, then the next epoch's order); validation
+        sources and ``start_step = 0`` give the generation order."""
+        n = len(self.specs)
+        if self.split != "train" or start_step <= 0 or n == 0:
+            return list(range(n))
+        epoch, j = divmod(int(start_step), n)
+        seen = np.zeros(n, dtype=bool)
+        out: list[int] = []
+        for i in np.concatenate([self.order(epoch)[j:], self.order(epoch + 1)]):
+            if not seen[i]:
+                seen[i] = True
+                out.append(int(i))
+        return out
+
     def _kitti_pair(self, step: int) -> TrainPair:
         from umereg.io import read_points
 
@@ -405,24 +423,41 @@ class PairSource:
         return out
 
 
+GENERATE_USAGE = "usage: python -m umereg.training.data CONFIG [K/N] [--from-step S]"
+
+
 def generate_cli(argv: list[str] | None = None) -> None:  # pragma: no cover - helper entry point
-    """``python -m umereg.training.data CONFIG [K/N]``: fill the cache (val, then train) in
-    this process; with ``K/N`` only the pairs i with i % N == K (run N of these at once;
-    indoor configs: the pairs of every N-th scene, see :meth:`PairSource.shard`)."""
+    """``python -m umereg.training.data CONFIG [K/N] [--from-step S]``: fill the cache (val,
+    then train) in this process; with ``K/N`` only the pairs i with i % N == K (run N of
+    these at once; indoor configs: the pairs of every N-th scene, see :meth:`PairSource.shard`);
+    with ``--from-step S`` the train pairs in the order a run resumed at step S needs them
+    (:meth:`PairSource.need_order`; the step of ``training/<run>/state.pt``), so that the
+    trainer on a fresh machine rarely waits."""
     import sys
 
     from umereg.training.config import load_train_config
 
-    args = sys.argv[1:] if argv is None else argv
+    args = list(sys.argv[1:] if argv is None else argv)
+    from_step = 0
+    if "--from-step" in args:
+        at = args.index("--from-step")
+        try:
+            from_step = int(args[at + 1])
+        except (IndexError, ValueError):
+            raise SystemExit(GENERATE_USAGE) from None
+        if from_step < 0:
+            raise SystemExit(f"--from-step needs a step >= 0, got {from_step}")
+        del args[at:at + 2]
     if not args:
-        raise SystemExit("usage: python -m umereg.training.data CONFIG [K/N]")
+        raise SystemExit(GENERATE_USAGE)
     cfg = load_train_config(args[0])
     k, n_shards = (int(v) for v in args[1].split("/")) if len(args) > 1 else (0, 1)
     if not 0 <= k < n_shards:
         raise SystemExit(f"shard K/N needs 0 <= K < N, got {k}/{n_shards}")
     for split, n in (("val", cfg.data.n_val_pairs), ("train", cfg.data.n_pairs)):
         src = PairSource(cfg.data, cfg.seed, split, n, background=False, log=print)
-        for i in src.shard(k, n_shards):
+        mine = set(src.shard(k, n_shards))
+        for i in (j for j in src.need_order(from_step) if j in mine):
             t0 = time.time()
             p = src.pair(i)
             if p is not None:

@@ -193,7 +193,8 @@ class Trainer:
             if self.log.path.is_file():
                 self.log.path.unlink()
         cfg.save(self.out / "config.json")
-        self.data = PairSource(cfg.data, cfg.seed, "train", background=background, log=self._print)
+        self.data = PairSource(cfg.data, cfg.seed, "train", background=background, log=self._print,
+                               start_step=self.step * cfg.grad_accum)
         self.val = None
         if cfg.validation.every and cfg.validation.n_pairs:
             self.val = PairSource(cfg.data, cfg.seed, "val", cfg.validation.n_pairs, background=background,
