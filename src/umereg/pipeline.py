@@ -472,10 +472,10 @@ class Registrar:
                         and min(cfg.matching.third_pass_hypotheses, len(s_full.keypoints)) > n_second):
                     passes.append(self._pair(s_full, t_full, cfg.matching.third_pass_hypotheses, timer, n_threads,
                                              cfg.selection))
-                    passes[-1]["retry_of"] = passes[-2]
-            p = _answer(passes[-1])
+            answer = _answer_index(passes)
+            p = passes[answer]
             info["passes"] = len(passes)
-            info["answer_pass"] = next(i + 1 for i, q in enumerate(passes) if q is p)
+            info["answer_pass"] = answer + 1
             info["n_keypoints"] = p["n_keypoints"]
             with timer.stage("refinement"):
                 T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
@@ -541,15 +541,14 @@ class Registrar:
                              "prepare it with this Registrar")
 
 
-def _answer(last: dict[str, Any]) -> dict[str, Any]:
-    """The pass whose answer counts: the last one, or, when it retried the pass before it with
-    more hypotheses, the better-scored of the two (they score on the same selection sides, so
-    their winners' fine scores compare)."""
-    before = last.get("retry_of")
-    if before is None:
-        return last
+def _answer_index(passes: list[dict[str, Any]]) -> int:
+    """Index of the pass whose answer counts: the last one, or, after a third pass (a retry of
+    the second with more hypotheses), the better-scored of the two (they score on the same
+    selection sides, so their winners' fine scores compare; a tie goes to the third)."""
+    if len(passes) < 3:
+        return len(passes) - 1
     score = lambda q: float(q["chosen"].scores[q["chosen"].best])  # noqa: E731
-    return last if score(last) >= score(before) else before
+    return 2 if score(passes[2]) >= score(passes[1]) else 1
 
 
 def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud, cfg: RegistrationConfig,
