@@ -174,3 +174,28 @@ def test_a_third_pass_retries_with_more_hypotheses_and_keeps_the_better_answer(s
         two = Registrar(reg.config.with_overrides(**over, **{"matching.third_pass_hypotheses": n}),
                         coloring=reg.colorings).register(src, tgt)
         assert two.info["passes"] == 2 and two.n_hypotheses == 700
+
+
+def test_the_third_pass_reuses_the_second_and_gives_what_a_fresh_pass_gives(scene):
+    """The third pass draws from the second's d_pF search and keeps its hypotheses and scores
+    (the seeded draws are nested): the same hypotheses, scores and answer as a pass from scratch."""
+    from umereg.pipeline import _Timer
+
+    src, tgt, T_gt, reg = scene
+    over = {"keypoints.first_pass": 800, "matching.first_pass_hypotheses": 200, "matching.n_hypotheses": 500,
+            "selection.agree_rre_deg": 1e-3, "selection.agree_rte_m": 1e-3, "matching.third_pass_hypotheses": 2500}
+    r = Registrar(reg.config.with_overrides(**over), coloring=reg.colorings)
+    res = r.register(src, tgt, diagnostics=True)
+    second, third = res.diagnostics["passes"][1:]
+    assert third["search"] is second["search"] and third["scorer"] is second["scorer"]
+    n2 = len(second["R"])
+    np.testing.assert_array_equal(third["R"][:n2], second["R"])
+    fresh = r._pair(second["source"], second["target"], 2500, _Timer(), 2, r.config.selection)
+    assert fresh["search"] is not second["search"]
+    for key in ("i_s", "i_t", "d_pf"):
+        np.testing.assert_array_equal(third[key], fresh[key])
+    np.testing.assert_allclose(third["R"], fresh["R"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(third["t"], fresh["t"], rtol=0, atol=1e-9)
+    assert third["chosen"].best == fresh["chosen"].best
+    np.testing.assert_array_equal(third["chosen"].refined, fresh["chosen"].refined)
+    np.testing.assert_allclose(third["chosen"].scores, fresh["chosen"].scores, rtol=1e-12, atol=1e-15)

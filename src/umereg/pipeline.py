@@ -46,7 +46,7 @@ from umereg.errors import DegenerateInputError, InputError
 from umereg.estimation import rtume
 from umereg.geometry import make_T, translation_T
 from umereg.inputs import as_points
-from umereg.matching import match
+from umereg.matching import draw_matches, search_matches
 from umereg.refinement import IcpCloud, alignment_stats, prepare_icp, refine_prepared
 from umereg.result import RegistrationResult
 from umereg.trust import assess
@@ -471,7 +471,7 @@ class Registrar:
                         and n_second >= cfg.matching.n_hypotheses
                         and min(cfg.matching.third_pass_hypotheses, len(s_full.keypoints)) > n_second):
                     passes.append(self._pair(s_full, t_full, cfg.matching.third_pass_hypotheses, timer, n_threads,
-                                             cfg.selection))
+                                             cfg.selection, extend=passes[-1]))
             answer = _answer_index(passes)
             p = passes[answer]
             info["passes"] = len(passes)
@@ -510,28 +510,50 @@ class Registrar:
         )
 
     def _pair(self, src: PreparedCloud, tgt: PreparedCloud, n_hypotheses: int, timer: "_Timer",
-              n_threads: int, selection: Any) -> dict[str, Any]:
-        """Matching, estimation and selection of one pass; the coarse answer."""
+              n_threads: int, selection: Any, extend: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Matching, estimation and selection of one pass; the coarse answer.
+
+        ``extend``: an earlier pass on the same two clouds with fewer hypotheses (the third
+        pass retrying the second). Its d_pF search, and the hypotheses and scores of the
+        matches the two share, are reused: the seeded draws are nested, so the earlier
+        pass's matches are the first ones of this pass (checked, not assumed). Same
+        result as a pass from scratch, without repeating the search."""
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, _MATCHING, len(src.keypoints), len(tgt.keypoints)])
+        same = (extend is not None and extend["source"] is src and extend["target"] is tgt
+                and extend["selection"] == selection)
         with timer.stage("matching"):
             m = cfg.matching
-            if m.method == "hungarian" and len(src.projections) * len(tgt.projections) > 25_000_000:
-                warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=3)
-            i_s, i_t, d_pf = match(src.projections, tgt.projections, method=m.method, n=n_hypotheses,
-                                   temperature=m.temperature, chunk_size=m.chunk_size, precision=m.precision,
-                                   bf16_min_pairs=m.bf16_min_pairs, rng=rng)
+            if same:
+                found = extend["search"]
+            else:
+                if m.method == "hungarian" and len(src.projections) * len(tgt.projections) > 25_000_000:
+                    warnings.warn("Hungarian matching on more than 5000 x 5000 descriptors is slow", stacklevel=3)
+                found = search_matches(src.projections, tgt.projections, method=m.method, chunk_size=m.chunk_size,
+                                       precision=m.precision, bf16_min_pairs=m.bf16_min_pairs)
+            i_s, i_t, d_pf = draw_matches(found, n=n_hypotheses, temperature=m.temperature, rng=rng)
             if len(i_s) == 0:
                 raise DegenerateInputError("no descriptor matches: nothing to hypothesise from")
+        k = 0  # hypotheses shared with ``extend``: its matches are a prefix of these
+        if same:
+            k = len(extend["i_s"])
+            if not (k <= len(i_s) and np.array_equal(i_s[:k], extend["i_s"]) and np.array_equal(i_t[:k], extend["i_t"])):
+                k = 0
         with timer.stage("estimation"):
-            R, t = rtume(src.descriptors[i_s], tgt.descriptors[i_t], src.keypoints[i_s], tgt.keypoints[i_t])
+            R_new, t_new = rtume(src.descriptors[i_s[k:]], tgt.descriptors[i_t[k:]], src.keypoints[i_s[k:]],
+                                 tgt.keypoints[i_t[k:]])
+            R = np.concatenate([extend["R"], R_new]) if k else R_new
+            t = np.concatenate([extend["t"], t_new]) if k else t_new
         with timer.stage("selection"):
-            scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(selection.n_points),
-                                                            tgt.selection_target(selection.n_points), selection)
-            chosen = select(scorer, R, t)
+            if k:
+                scorer = extend["scorer"]
+            else:
+                scorer = FeatureCorrelationScorer.from_prepared(src.selection_source(selection.n_points),
+                                                                tgt.selection_target(selection.n_points), selection)
+            chosen = select(scorer, R, t, prior=extend["chosen"] if k else None)
         return {"R": R, "t": t, "i_s": i_s, "i_t": i_t, "d_pf": d_pf, "chosen": chosen, "source": src, "target": tgt,
-                "T_local_coarse": make_T(R[chosen.best], t[chosen.best]),
-                "n_keypoints": [len(src.keypoints), len(tgt.keypoints)]}
+                "T_local_coarse": make_T(R[chosen.best], t[chosen.best]), "search": found, "scorer": scorer,
+                "selection": selection, "n_keypoints": [len(src.keypoints), len(tgt.keypoints)]}
 
     def _check_compatible(self, cloud: PreparedCloud, name: str) -> None:
         mine, theirs = _preparation_fields(self.config), _preparation_fields(cloud.config)

@@ -124,6 +124,7 @@ class SelectionResult:
     scores: np.ndarray  # (H,) fine score for the refined ones, coarse score elsewhere
     refined: np.ndarray  # indices of the hypotheses that got the fine score, best first
     confidence: float
+    coarse: np.ndarray | None = None  # (H,) the coarse (field) score of every hypothesis
 
 
 @dataclass
@@ -283,16 +284,34 @@ def agreement(R: np.ndarray, t: np.ndarray, best: int, candidates: np.ndarray, r
     return float(np.mean((e_r <= rre_max) & (e_t <= rte_max)))
 
 
-def select(scorer: FeatureCorrelationScorer, R: np.ndarray, t: np.ndarray) -> SelectionResult:
-    """Coarse-to-fine PC-FCHT argmax and its agreement-based confidence."""
+def select(scorer: FeatureCorrelationScorer, R: np.ndarray, t: np.ndarray,
+           prior: SelectionResult | None = None) -> SelectionResult:
+    """Coarse-to-fine PC-FCHT argmax and its agreement-based confidence.
+
+    ``prior``: the selection, by the same ``scorer``, of hypotheses that are the first
+    ``len(prior.coarse)`` of ``R, t`` (a pass retried with more hypotheses): their coarse and
+    exact scores are taken from it instead of being computed again. The result is the same
+    as without it."""
     cfg = scorer.config
     if len(R) == 0:
         raise ValueError("no hypotheses to select from")
-    scores = scorer.score_field(R, t, cfg.coarse_points)
-    top = np.argsort(-scores, kind="stable")[: cfg.refine_top]
-    scores[top] = scorer.score(R[top], t[top], cfg.fine_points)
-    fine = scores[top]
+    m = 0 if prior is None or prior.coarse is None else len(prior.coarse)
+    if m > len(R):
+        raise ValueError(f"the prior selection has {m} hypotheses, more than the {len(R)} given")
+    coarse = np.empty(len(R))
+    coarse[:m] = prior.coarse if m else 0.0
+    coarse[m:] = scorer.score_field(R[m:], t[m:], cfg.coarse_points)
+    scores = coarse.copy()
+    top = np.argsort(-coarse, kind="stable")[: cfg.refine_top]
+    fine = np.empty(len(top))
+    known = np.zeros(len(top), bool)
+    if m:
+        known = np.isin(top, prior.refined)
+        fine[known] = prior.scores[top[known]]
+    if not known.all():
+        fine[~known] = scorer.score(R[top[~known]], t[top[~known]], cfg.fine_points)
+    scores[top] = fine
     ranked = top[np.argsort(-fine, kind="stable")]
     best = int(ranked[0])
     confidence = agreement(R, t, best, ranked[:10], cfg.agree_rre_deg, cfg.agree_rte_m)
-    return SelectionResult(best=best, scores=scores, refined=ranked, confidence=confidence)
+    return SelectionResult(best=best, scores=scores, refined=ranked, confidence=confidence, coarse=coarse)
