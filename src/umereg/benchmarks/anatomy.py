@@ -14,7 +14,14 @@ records, against the ground truth:
 * the oracle: source keypoints in the overlap paired with target descriptors taken at the
   GT-transformed keypoints - the share of their RTUME hypotheses within (5 deg, 2 m), i.e.
   the coloring's quality without matching; and the share of the actual matches whose
-  target keypoint lies within 2 m of the GT position (matching precision).
+  target keypoint lies within 2 m of the GT position (matching precision); the oracle's
+  shares within the looser boxes of ``NEAR`` and its median errors (how precise one
+  correctly matched local descriptor's hypothesis is);
+* the basin: over every pass, the hypotheses within (10 deg, 4 m) and (20 deg, 8 m) of the
+  truth, the coarse rank (within its pass) of the best-ranked one, and whether the
+  pipeline's ICP started from it lands within normal precision (``near_icp_ok``): a
+  failure with ``near_icp_ok`` and no correct hypothesis is one that refining more than
+  the winner before choosing could fix.
 
 Each failing pair (not within normal precision) gets one class, first that applies:
 ``refinement`` (coarse right, refined wrong), ``selection`` (a correct hypothesis
@@ -36,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 CORRECT = (5.0, 2.0)
+NEAR = ((10.0, 4.0), (20.0, 8.0))  # looser boxes: hypotheses in ICP's basin, not yet right
 OVERLAP_RADIUS = 0.6
 CLASSES = ("refinement", "selection", "overlap", "coloring", "matching")
 
@@ -43,7 +51,8 @@ CLASSES = ("refinement", "selection", "overlap", "coloring", "matching")
 def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed: int = 0) -> dict:
     """Register one pair with diagnostics and take it apart (see the module docstring)."""
     from umereg.estimation import rtume
-    from umereg.geometry import KDTree, transform_points, translation_T
+    from umereg.geometry import KDTree, make_T, transform_points, translation_T
+    from umereg.refinement import refine_prepared
     from umereg.metrics import NORMAL_PRECISION, registration_errors, rre_deg, rte
     from umereg.ume.descriptors import local_ume
 
@@ -74,6 +83,8 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     # oracle: target descriptors at the GT positions of the overlap keypoints
     cfg = reg.config.descriptor
     oracle_share = None
+    oracle_near = [None] * len(NEAR)
+    oracle_median = [None, None]
     n_oracle = 0
     if in_overlap.any():
         H_t, ok_t = local_ume(tgt.points, tgt.features, kp_moved[in_overlap], radius=cfg.radius, max_nn=cfg.max_nn,
@@ -83,7 +94,31 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
         n_oracle = int(sel.sum())
         if n_oracle:
             R_o, t_o = rtume(H_s[sel], H_t[sel], src.keypoints[in_overlap][sel], kp_moved[in_overlap][sel])
-            oracle_share = float(np.mean((rre_deg(R_o, R_gt[None]) <= CORRECT[0]) & (rte(t_o, t_gt[None]) <= CORRECT[1])))
+            er_o, et_o = rre_deg(R_o, R_gt[None]), rte(t_o, t_gt[None])
+            oracle_share = float(np.mean((er_o <= CORRECT[0]) & (et_o <= CORRECT[1])))
+            oracle_near = [float(np.mean((er_o <= a) & (et_o <= b))) for a, b in NEAR]
+            oracle_median = [float(np.median(er_o)), float(np.median(et_o))]
+    # the basin: near hypotheses of every pass, the best-ranked one, ICP from it
+    n_near = [0] * len(NEAR)
+    near_rank, near_pass, near_icp_ok = None, None, None
+    for k, p in enumerate(d["passes"]):
+        e_rp, e_tp = rre_deg(p["R"], R_gt[None]), rte(p["t"], t_gt[None])
+        coarse = p["chosen"].coarse if p["chosen"].coarse is not None else p["chosen"].scores
+        rank_p = np.empty(len(coarse), np.int64)
+        rank_p[np.argsort(-coarse, kind="stable")] = np.arange(len(coarse))
+        for b, (a_deg, a_m) in enumerate(NEAR):
+            near = (e_rp <= a_deg) & (e_tp <= a_m)
+            n_near[b] += int(near.sum())
+            if b == len(NEAR) - 1 and near.any():
+                j = int(np.flatnonzero(near)[np.argmin(rank_p[near])])
+                if near_rank is None or rank_p[j] < near_rank:
+                    near_rank, near_pass, near_j = int(rank_p[j]), k + 1, j
+    if near_rank is not None:
+        p = d["passes"][near_pass - 1]
+        T_n = refine_prepared(src.icp, tgt.icp, make_T(p["R"][near_j], p["t"][near_j]), reg.config.refinement,
+                              max(1, reg.config.n_threads))
+        e_n = registration_errors(translation_T(tgt.origin) @ T_n @ translation_T(-src.origin), T_gt)
+        near_icp_ok = bool(e_n[0] <= NORMAL_PRECISION[0] and e_n[1] <= NORMAL_PRECISION[1])
     # matching precision: target keypoint of the match near the GT position of the source keypoint
     gt_pos = kp_moved[d["match_source"]]
     match_prec = float(np.mean(np.linalg.norm(tgt.keypoints[d["match_target"]] - gt_pos, axis=1) <= CORRECT[1]))
@@ -110,6 +145,8 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
         "best_correct_refined": bool(correct[d["refined"]].any()),
         "overlap": overlap, "n_keypoints": int(len(src.keypoints)), "keypoints_in_overlap": int(in_overlap.sum()),
         "oracle_share": oracle_share, "n_oracle": n_oracle, "match_precision": match_prec,
+        "oracle_near": oracle_near, "oracle_median_rre_rte": oracle_median,
+        "n_near": n_near, "near_rank": near_rank, "near_pass": near_pass, "near_icp_ok": near_icp_ok,
         "confidence": float(res.confidence), "score": float(res.score), "fitness": float(res.fitness),
     }
 
@@ -128,19 +165,24 @@ def summarise(rows: list[dict]) -> dict:
             "median_match_precision": float(np.median([r["match_precision"] for r in sel])),
             "median_overlap_failures": float(np.median([r["overlap"] for r in fails])) if fails else None,
             "median_overlap_ok": float(np.median([r["overlap"] for r in sel if r["ok"]])) if len(fails) < len(sel) else None,
+            # failures whose pipeline ICP from the best-ranked near hypothesis lands right, and those ranks
+            "failures_near_icp_ok": sum(bool(r.get("near_icp_ok")) for r in fails),
+            "near_ranks_failures": sorted(r["near_rank"] for r in fails if r.get("near_icp_ok")),
         }
     return out
 
 
 def markdown(summary: dict) -> str:
-    lines = ["| list | pairs | RR normal | " + " | ".join(CLASSES) + " | oracle share (median, all / failed) | match precision |",
-             "|---|---|---|" + "---|" * len(CLASSES) + "---|---|"]
+    lines = ["| list | pairs | RR normal | " + " | ".join(CLASSES) + " | oracle share (median, all / failed) | match precision "
+             "| failures ICP fixes from a near hypothesis (its coarse ranks) |",
+             "|---|---|---|" + "---|" * len(CLASSES) + "---|---|---|"]
     for name, s in summary.items():
         fo = s["median_oracle_share_failures"]
         lines.append(f"| {name} | {s['n_pairs']} | {100 * s['rr_normal']:.1f} % | "
                      + " | ".join(str(s["classes"][c]) for c in CLASSES)
                      + f" | {100 * s['median_oracle_share']:.1f} % / {'-' if fo is None else f'{100 * fo:.1f} %'}"
-                     + f" | {100 * s['median_match_precision']:.1f} % |")
+                     + f" | {100 * s['median_match_precision']:.1f} % | {s.get('failures_near_icp_ok', '-')}"
+                     + f" ({', '.join(map(str, s.get('near_ranks_failures', [])))}) |")
     return "\n".join(lines)
 
 

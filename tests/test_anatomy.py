@@ -1,0 +1,35 @@
+"""The failure-anatomy tool (umereg.benchmarks.anatomy) on a small synthetic scene pair."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from umereg.benchmarks.anatomy import NEAR, analyse, markdown, summarise
+from umereg.config import preset
+from umereg.pipeline import Registrar
+from test_pipeline import FAST, _scan_pair
+
+
+def test_anatomy_of_a_registered_pair_and_of_one_with_the_truth_moved():
+    src, tgt, T_gt, coloring = _scan_pair(150.0, seed=7)
+    reg = Registrar(preset("outdoor").with_overrides(**FAST), coloring=coloring)
+    row = analyse(reg, src, tgt, T_gt)
+    assert row["ok"] and row["class"] is None
+    # every correct hypothesis is also near; the loosest box holds at least as many as the tighter
+    assert row["n_correct"] <= row["n_near"][0] <= row["n_near"][1]
+    assert row["near_rank"] is not None and row["near_icp_ok"] is True
+    assert 0.0 < row["oracle_share"] <= row["oracle_near"][0] <= row["oracle_near"][1] <= 1.0
+    assert len(row["oracle_near"]) == len(NEAR) and row["oracle_median_rre_rte"][0] >= 0.0
+
+    # the same registration judged against a "truth" 90 deg away: a failure nothing near
+    far = T_gt.copy()
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    far[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T_gt[:3, :3]
+    bad = analyse(reg, src, tgt, far)
+    assert not bad["ok"] and bad["class"] is not None
+    rows = [{"list": "demo", "id": "a", **row}, {"list": "demo", "id": "b", **bad}]
+    summary = summarise(rows)["demo"]
+    assert summary["n_pairs"] == 2 and summary["n_ok"] == 1
+    assert summary["failures_near_icp_ok"] == int(bool(bad["near_icp_ok"]))
+    table = markdown(summarise(rows))
+    assert "| demo | 2 | 50.0 % |" in table and "near hypothesis" in table
