@@ -5,6 +5,9 @@
   exp((1 - d) / temperature) (Gumbel top-k, seeded).
 * ``mutual_nn``: pairs that are each other's nearest neighbour, best first.
 * ``hungarian`` (paper): the optimal one-to-one assignment on the d_pF matrix, best first.
+
+:func:`match` is :func:`search_matches` (the d_pF search, the costly part) followed by
+:func:`draw_matches`; a pass retried with more hypotheses draws again from the same search.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ class MatchSearch:
     row_arg: np.ndarray  # (S,) d_pF-nearest target of each source descriptor (nn_softmax, mutual_nn)
     row_d: np.ndarray  # (S,) its distance
     col_arg: np.ndarray | None  # (T,) nearest source of each target (mutual_nn only)
-    assignment: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # hungarian: rows, cols, d, best first
+    # hungarian (and any method on empty input): the matches themselves, rows, cols, d, best first
+    assignment: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def search_matches(
