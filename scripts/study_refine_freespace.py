@@ -68,7 +68,7 @@ def run(name: str, every: int, weights: str, out_path: str) -> None:
                         T = Tn
                 Rs.append(T[:3, :3]); ts.append(T[:3, 3])
             Rs, ts = np.array(Rs), np.array(ts)
-            sc = p["scorer"].score(Rs, ts, p["selection"].fine_points)
+            sc = p["scorer"].score(Rs, ts, p["scorer"].config.fine_points)
             b = int(np.argmax(sc))
             per_pass.append((float(sc[b]), make_T(Rs[b], ts[b])))
             for c in range(len(top)):

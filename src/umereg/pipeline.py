@@ -521,7 +521,7 @@ class Registrar:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, _MATCHING, len(src.keypoints), len(tgt.keypoints)])
         same = (extend is not None and extend["source"] is src and extend["target"] is tgt
-                and extend["selection"] == selection)
+                and extend["scorer"].config == selection)
         with timer.stage("matching"):
             m = cfg.matching
             if same:
@@ -553,7 +553,7 @@ class Registrar:
             chosen = select(scorer, R, t, prior=extend["chosen"] if k else None)
         return {"R": R, "t": t, "i_s": i_s, "i_t": i_t, "d_pf": d_pf, "chosen": chosen, "source": src, "target": tgt,
                 "T_local_coarse": make_T(R[chosen.best], t[chosen.best]), "search": found, "scorer": scorer,
-                "selection": selection, "n_keypoints": [len(src.keypoints), len(tgt.keypoints)]}
+                "n_keypoints": [len(src.keypoints), len(tgt.keypoints)]}
 
     def _check_compatible(self, cloud: PreparedCloud, name: str) -> None:
         mine, theirs = _preparation_fields(self.config), _preparation_fields(cloud.config)

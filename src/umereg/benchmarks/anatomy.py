@@ -103,16 +103,16 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     near_rank, near_pass, near_icp_ok = None, None, None
     for k, p in enumerate(d["passes"]):
         e_rp, e_tp = rre_deg(p["R"], R_gt[None]), rte(p["t"], t_gt[None])
-        coarse = p["chosen"].coarse if p["chosen"].coarse is not None else p["chosen"].scores
-        rank_p = np.empty(len(coarse), np.int64)
-        rank_p[np.argsort(-coarse, kind="stable")] = np.arange(len(coarse))
         for b, (a_deg, a_m) in enumerate(NEAR):
-            near = (e_rp <= a_deg) & (e_tp <= a_m)
-            n_near[b] += int(near.sum())
-            if b == len(NEAR) - 1 and near.any():
-                j = int(np.flatnonzero(near)[np.argmin(rank_p[near])])
-                if near_rank is None or rank_p[j] < near_rank:
-                    near_rank, near_pass, near_j = int(rank_p[j]), k + 1, j
+            n_near[b] += int(((e_rp <= a_deg) & (e_tp <= a_m)).sum())
+        loosest = np.flatnonzero((e_rp <= NEAR[-1][0]) & (e_tp <= NEAR[-1][1]))
+        if len(loosest):
+            coarse = p["chosen"].coarse
+            rank_p = np.empty(len(coarse), np.int64)
+            rank_p[np.argsort(-coarse, kind="stable")] = np.arange(len(coarse))
+            j = int(loosest[np.argmin(rank_p[loosest])])
+            if near_rank is None or rank_p[j] < near_rank:
+                near_rank, near_pass, near_j = int(rank_p[j]), k + 1, j
     if near_rank is not None:
         p = d["passes"][near_pass - 1]
         T_n = refine_prepared(src.icp, tgt.icp, make_T(p["R"][near_j], p["t"][near_j]), reg.config.refinement,
