@@ -168,6 +168,29 @@ class RefinementConfig(_Section):
                                  "pair, so it is off by default (docs/timings.md)")
 
 
+class VerificationConfig(_Section):
+    """Free-space verification of unsure answers (``umereg.verification``).
+
+    When a pair's first pass is unsure (a second pass ran, or a single pass's confidence is
+    below ``selection.accept_confidence``) and ``sensor_frame`` holds, the ``top_k`` best
+    hypotheses of each pass by coarse score, and the pipeline's answer, are refined with a
+    cheap wide ICP, scored exactly and tested for free-space violations; the best-scored
+    candidate that violates neither scan's free space becomes the answer (docs/failures.md)."""
+
+    enabled: bool = Field(True, description="verify unsure answers (acts only when sensor_frame is true)")
+    top_k: int = Field(10, ge=1, description="hypotheses per pass, best by coarse score, that become candidates")
+    voxel_size: float = Field(1.2, gt=0, description="the candidates' ICP moves the source voxelised at this (m)")
+    correspondences: tuple[float, ...] = Field(
+        (3.0, 1.5), min_length=1, description="the candidates' ICP stages, max correspondence distance (m) each")
+    max_iterations: int = Field(10, gt=0, description="ICP iterations per stage")
+    max_violation: float = Field(
+        0.02, ge=0, le=1, description="a candidate may put at most this share of a scan's tested points in the other "
+                                      "scan's free space, both ways")
+    max_tilt_deg: float = Field(
+        90.0, gt=0, le=180, description="and may tilt the source's up axis at most this far from the target's (a "
+                                        "flip onto the other's ground shows no violation: > 90 deg)")
+
+
 class RegistrationConfig(_Section):
     preset: str = "outdoor"
     seed: int = 0
@@ -184,6 +207,7 @@ class RegistrationConfig(_Section):
     matching: MatchingConfig = MatchingConfig()
     selection: SelectionConfig = SelectionConfig()
     refinement: RefinementConfig = RefinementConfig()
+    verification: VerificationConfig = VerificationConfig()
 
     # ------------------------------------------------------------------ overrides
     def with_overrides(self, **overrides: Any) -> "RegistrationConfig":
@@ -238,6 +262,8 @@ def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
             "refinement.max_correspondence": 0.2 * s,
             "refinement.coarse_correspondences": tuple(d * s for d in base.refinement.coarse_correspondences),
             "refinement.voxel_size": rho,
+            "verification.voxel_size": 1.2 * s,
+            "verification.correspondences": tuple(d * s for d in base.verification.correspondences),
             "coloring.geometric_scales": tuple(r * s for r in base.coloring.geometric_scales),
             **counts,
         }

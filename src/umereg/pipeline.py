@@ -54,11 +54,13 @@ from umereg.selection import (
     FeatureCorrelationScorer,
     SelectionSource,
     SelectionTarget,
+    agreement,
     prepare_selection_source,
     prepare_selection_target,
     select,
 )
 from umereg.ume.descriptors import local_ume
+from umereg.verification import verify
 from umereg.ume.distance import grassmann_bases, projection_vectors
 
 
@@ -474,18 +476,27 @@ class Registrar:
                                              cfg.selection, extend=passes[-1]))
             answer = _answer_index(passes)
             p = passes[answer]
+            T_coarse, T_start, ranking = p["T_local_coarse"], p["T_local_coarse"], None
+            if cfg.sensor_frame and cfg.verification.enabled and (
+                    len(passes) > 1 or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence):
+                with timer.stage("verification"):
+                    answer, T_coarse, T_start, ranking, info["verification"] = _verify(
+                        passes, answer, src, tgt, cfg, n_threads)
+                p = passes[answer]
             info["passes"] = len(passes)
             info["answer_pass"] = answer + 1
             info["n_keypoints"] = p["n_keypoints"]
             with timer.stage("refinement"):
-                T_local = refine_prepared(src.icp, tgt.icp, p["T_local_coarse"], cfg.refinement, n_threads)
-                info["signals"] = _signals(p, T_local, src, tgt, cfg, n_threads)
+                T_local = refine_prepared(src.icp, tgt.icp, T_start, cfg.refinement, n_threads)
+                info["signals"] = _signals(p, T_coarse, T_local, src, tgt, cfg, n_threads, ranking)
                 fit = info["signals"][f"fitness@{cfg.refinement.max_correspondence:g}"]
                 p_correct, verdict = assess(info["signals"], info["passes"], cfg)
 
         compose = lambda T: translation_T(tgt.origin) @ T @ translation_T(-src.origin)  # noqa: E731
         timer.timings["total"] = time.perf_counter() - t_start
         chosen = p["chosen"]
+        score = float(chosen.scores[chosen.best]) if ranking is None else ranking["score"]
+        confidence = float(chosen.confidence) if ranking is None else ranking["agreement"]
         info["match_dpf_median"] = float(np.median(p["d_pf"]))
         info["cpu_times"] = timer.cpu_times
         info["coloring"] = src.coloring
@@ -493,13 +504,13 @@ class Registrar:
         if diagnostics:
             diag = {"R": p["R"], "t": p["t"], "scores": chosen.scores, "refined": chosen.refined,
                     "match_source": p["i_s"], "match_target": p["i_t"], "match_dpf": p["d_pf"],
-                    "source": p["source"], "target": p["target"], "T_local_coarse": p["T_local_coarse"],
+                    "source": p["source"], "target": p["target"], "T_local_coarse": T_coarse,
                     "T_local": T_local, "passes": passes}
         return RegistrationResult(
             T_target_source=compose(T_local),
-            T_target_source_coarse=compose(p["T_local_coarse"]),
-            score=float(chosen.scores[chosen.best]),
-            confidence=float(chosen.confidence),
+            T_target_source_coarse=compose(T_coarse),
+            score=score,
+            confidence=confidence,
             n_hypotheses=int(sum(len(q["R"]) for q in passes)),
             timings=timer.timings,
             fitness=fit,
@@ -573,11 +584,57 @@ def _answer_index(passes: list[dict[str, Any]]) -> int:
     return 2 if score(passes[2]) >= score(passes[1]) else 1
 
 
-def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud, cfg: RegistrationConfig,
-             n_threads: int) -> dict[str, float]:
+def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: PreparedCloud,
+            cfg: RegistrationConfig, n_threads: int) -> tuple[int, np.ndarray, np.ndarray, dict | None, dict]:
+    """Free-space verification (``umereg.verification``) of an unsure pair's answer.
+
+    Candidates: the answer first, then the ``top_k`` best hypotheses by coarse score of each
+    pass (a hypothesis two passes share counts once), all scored by the last pass's scorer.
+    Returns the answer's pass index, its coarse hypothesis, the transform ICP starts from, the
+    ranking evidence of a changed answer (None when it stays) and ``info["verification"]``."""
+    from umereg.metrics import rre_deg, rte
+
+    vcfg, sel = cfg.verification, cfg.selection
+    picks = [(answer, passes[answer]["chosen"].best)]
+    for q, pq in enumerate(passes):
+        picks += [(q, int(j)) for j in np.argsort(-pq["chosen"].coarse, kind="stable")[: vcfg.top_k]]
+    seen, cands = set(), []
+    for q, j in picks:
+        key = passes[q]["R"][j].tobytes() + passes[q]["t"][j].tobytes()
+        if key not in seen:
+            seen.add(key)
+            cands.append((q, j))
+    T0 = np.stack([make_T(passes[q]["R"][j], passes[q]["t"][j]) for q, j in cands])
+    v = verify(T0, src.icp, tgt.icp, passes[-1]["scorer"], -src.origin, -tgt.origin,
+               cfg.refinement.max_correspondence, vcfg, n_threads)
+    q, j = cands[max(v.best, 0)]
+    info = {"candidates": len(cands), "passed": int(v.passed.sum()), "changed": v.best > 0,
+            "answer_violation": [float(v.violation[0]), float(v.violation_reverse[0])],
+            "chosen": None if v.best < 0 else {"pass": q + 1, "coarse_rank": int(np.sum(
+                passes[q]["chosen"].coarse > passes[q]["chosen"].coarse[j])), "exact": float(v.exact[v.best]),
+                "violation": [float(v.violation[v.best]), float(v.violation_reverse[v.best])]}}
+    if v.best <= 0:  # the answer stands (it passed, or nothing did): refined from its own hypothesis
+        return answer, T0[0], T0[0], None, info
+    # a changed answer: its evidence against the candidates that disagree with it, after their ICP
+    Tv = v.T_target_source
+    e_r = rre_deg(Tv[:, :3, :3], Tv[v.best, :3, :3][None])
+    e_t = rte(Tv[:, :3, 3], Tv[v.best, :3, 3][None])
+    other = ((e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)) & v.passed  # the others passed are scored
+    pq = passes[q]
+    ranking = {"score": float(v.exact[v.best]),
+               "score_runner_up": float(v.exact[other].max()) if other.any() else 0.0,
+               "agreement": float(agreement(pq["R"], pq["t"], j, pq["chosen"].refined[:10], sel.agree_rre_deg,
+                                            sel.agree_rte_m))}
+    return q, T0[v.best], Tv[v.best], ranking, info
+
+
+def _signals(p: dict[str, Any], coarse: np.ndarray, T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud,
+             cfg: RegistrationConfig, n_threads: int, ranking: dict[str, float] | None = None) -> dict[str, float]:
     """Cheap evidence on whether the answer is right (inputs of a trust model): how the
     winner's score stands against the best hypothesis that disagrees with it, how far ICP
-    moved the coarse answer, and how well the clouds lie on each other after it."""
+    moved the coarse answer ``coarse``, and how well the clouds lie on each other after it.
+    ``ranking``: the score, runner-up score and agreement of an answer the verification
+    chose (instead of the pass's own winner's)."""
     from umereg.metrics import rre_deg, rte
 
     chosen, R, t = p["chosen"], p["R"], p["t"]
@@ -589,14 +646,16 @@ def _signals(p: dict[str, Any], T_local: np.ndarray, src: PreparedCloud, tgt: Pr
     other = ranked[(e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)]
     s_best = float(chosen.scores[best])
     s_other = float(chosen.scores[other[0]]) if len(other) else 0.0
-    coarse = p["T_local_coarse"]
+    agree = float(chosen.confidence)
+    if ranking is not None:
+        s_best, s_other, agree = ranking["score"], ranking["score_runner_up"], ranking["agreement"]
     move_r = float(rre_deg(T_local[:3, :3][None], coarse[:3, :3][None])[0])
     move_t = float(np.linalg.norm(T_local[:3, 3] - coarse[:3, 3]))
     d = cfg.refinement.max_correspondence
     out = {
         "score": s_best, "score_runner_up": s_other,
         "score_margin": (s_best - s_other) / max(abs(s_best), 1e-12),
-        "agreement": float(chosen.confidence), "icp_move_deg": move_r, "icp_move_m": move_t,
+        "agreement": agree, "icp_move_deg": move_r, "icp_move_m": move_t,
         "n_keypoints_min": float(min(len(p["source"].keypoints), len(p["target"].keypoints))),
         "match_dpf_median": float(np.median(p["d_pf"])),
         "sem_points_ratio": float(min(len(src.points), len(tgt.points)) / max(len(src.points), len(tgt.points))),

@@ -95,6 +95,24 @@ def refine_prepared(
     return T
 
 
+def wide_icp(source: IcpCloud, target: IcpCloud, T_target_source_init: np.ndarray, voxel_size: float,
+             distances: tuple[float, ...], max_iterations: int, n_threads: int = 1) -> np.ndarray:
+    """A cheap coarse alignment: point-to-point ICP stages at ``distances`` (in order), the
+    source voxelised at ``voxel_size``, ``max_iterations`` each (a stage that returns a
+    non-finite transform is skipped). Brings a hypothesis a few metres off into the basin
+    of :func:`refine_prepared`; it is not precise itself."""
+    T = np.asarray(T_target_source_init, dtype=np.float64).copy()
+    moving = source.coarser(voxel_size)
+    for distance in distances:
+        result = small_gicp.align(target.cloud, moving, target.tree, T, registration_type="ICP",
+                                  max_correspondence_distance=float(distance), max_iterations=int(max_iterations),
+                                  num_threads=max(1, n_threads))
+        T_new = np.asarray(result.T_target_source, dtype=np.float64)
+        if np.all(np.isfinite(T_new)):
+            T = T_new
+    return T
+
+
 def alignment_stats(source: IcpCloud, target: IcpCloud, T_target_source: np.ndarray, radii: tuple[float, ...],
                     n_threads: int = 1) -> dict[str, float]:
     """How well the voxelised source lies on the target after T: the share of its points

@@ -1,0 +1,78 @@
+"""Free-space verification of an unsure answer (docs/failures.md, "Refine the top 10").
+
+On far, low-overlap pairs the PC-FCHT winner is often a symmetric wrong answer - the
+road the other way (~180 deg), a quarter turn, or the right road shifted tens of metres
+along itself - while a hypothesis near the truth ranks among the first few by coarse
+score. A wrong answer of that kind puts walls and cars of one scan where the other scan's
+beams passed freely; a right one does not. So, for an unsure pair, each candidate
+(``VerificationConfig.top_k`` per pass, and the pipeline's answer) is
+
+1. moved into its basin by a cheap wide ICP (``umereg.refinement.wide_icp``: the source
+   voxelised at ``voxel_size``, ``correspondences`` stages of ``max_iterations``),
+2. tested against both scans' free space (``umereg.freespace``: both range images are
+   built once per pair) and for a flip (the source's up axis more than ``max_tilt_deg``
+   from the target's),
+3. scored exactly by the pass's PC-FCHT scorer (its ``fine_points``) if it passed;
+
+and the best-scored candidate that passes becomes the answer (none passes: the answer
+stays). The pipeline then refines it as any answer.
+
+Only for single-viewpoint scans in their sensors' frames (``RegistrationConfig.sensor_frame``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from umereg.config import VerificationConfig
+from umereg.freespace import DEFAULT, FreeSpaceConfig, range_image, tilt_deg, violations
+from umereg.refinement import IcpCloud, wide_icp
+
+__all__ = ["VerificationResult", "verify"]
+
+
+@dataclass
+class VerificationResult:
+    T_target_source: np.ndarray  # (C, 4, 4) the candidates after the wide ICP
+    exact: np.ndarray  # (C,) exact PC-FCHT score at those transforms (NaN: not scored, it failed the tests)
+    violation: np.ndarray  # (C,) share of the source's tested points in the target's free space (NaN: none seen)
+    violation_reverse: np.ndarray  # (C,) the same, target points in the source's free space
+    tilt_deg: np.ndarray  # (C,) angle between the two up axes
+    passed: np.ndarray  # (C,) bool: within max_violation both ways and max_tilt_deg
+    best: int  # the best-scored candidate that passed; -1 when none did
+
+
+def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer, source_sensor: np.ndarray,
+           target_sensor: np.ndarray, d: float, config: VerificationConfig, n_threads: int = 1,
+           freespace: FreeSpaceConfig = DEFAULT) -> VerificationResult:
+    """Verify candidate transforms ``T_candidates`` (C, 4, 4) of ``source`` into ``target``.
+
+    ``scorer``: the pass's :class:`umereg.selection.FeatureCorrelationScorer` (same local
+    frames as the ICP clouds); ``*_sensor``: each sensor's position in its cloud's frame;
+    ``d``: the ICP distance, the free-space margins' length unit. A violation that cannot
+    be measured (no tested point seen by the other sensor) counts as failed."""
+    T0 = np.asarray(T_candidates, dtype=np.float64)
+    if T0.ndim != 3 or T0.shape[1:] != (4, 4) or len(T0) == 0:
+        raise ValueError(f"T_candidates must be (C, 4, 4) with C >= 1, got shape {T0.shape}")
+    n = len(T0)
+    T = np.stack([wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
+                           config.max_iterations, n_threads) for c in range(n)])
+    image_target = range_image(target.points, target_sensor, d, freespace)
+    image_source = range_image(source.points, source_sensor, d, freespace)
+    viol = np.full(n, np.nan)
+    viol_rev = np.full(n, np.nan)
+    tilt = np.full(n, np.nan)
+    for c in range(n):
+        viol[c], _ = violations(source.points, T[c], target_sensor, image_target, d, freespace)
+        viol_rev[c], _ = violations(target.points, np.linalg.inv(T[c]), source_sensor, image_source, d, freespace)
+        tilt[c] = tilt_deg(T[c])
+    with np.errstate(invalid="ignore"):  # NaN compares false: not passed
+        passed = (viol <= config.max_violation) & (viol_rev <= config.max_violation) & (tilt <= config.max_tilt_deg)
+    exact = np.full(n, np.nan)  # only the candidates that passed are scored (the costly part)
+    if passed.any():
+        exact[passed] = scorer.score(T[passed, :3, :3], T[passed, :3, 3], scorer.config.fine_points)
+    passed &= np.isfinite(exact)
+    best = int(np.flatnonzero(passed)[np.argmax(exact[passed])]) if passed.any() else -1
+    return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best)
