@@ -152,7 +152,8 @@ def test_a_third_pass_retries_with_more_hypotheses_and_keeps_the_better_answer(s
     src, tgt, T_gt, reg = scene
     # agreement boxes of 1 mm / 0.001 deg: no two hypotheses agree, so every pass is unsure
     over = {"keypoints.first_pass": 800, "matching.first_pass_hypotheses": 200, "matching.n_hypotheses": 500,
-            "selection.agree_rre_deg": 1e-3, "selection.agree_rte_m": 1e-3}
+            "selection.agree_rre_deg": 1e-3, "selection.agree_rte_m": 1e-3,
+            "verification.enabled": False}  # the passes' own answers (test_verification: with it)
     three = Registrar(reg.config.with_overrides(**over, **{"matching.third_pass_hypotheses": 2500}),
                       coloring=reg.colorings).register(src, tgt, diagnostics=True)
     passes = three.diagnostics["passes"]

@@ -608,18 +608,22 @@ def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: 
     v = verify(T0, src.icp, tgt.icp, passes[-1]["scorer"], -src.origin, -tgt.origin,
                cfg.refinement.max_correspondence, vcfg, n_threads)
     q, j = cands[max(v.best, 0)]
-    info = {"candidates": len(cands), "passed": int(v.passed.sum()), "changed": v.best > 0,
+    Tv = v.T_target_source
+    e_r = rre_deg(Tv[:, :3, :3], Tv[max(v.best, 0), :3, :3][None])
+    e_t = rte(Tv[:, :3, 3], Tv[max(v.best, 0), :3, 3][None])
+    other = (e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)  # candidates that disagree with the winner
+    # "changed": the answer is another one (outside the agreement box of the old answer, both after
+    # the wide ICP); a winner inside it is the same answer, refined from a better start
+    info = {"candidates": len(cands), "passed": int(v.passed.sum()), "replaced": v.best > 0,
+            "changed": bool(v.best > 0 and other[0]),
             "answer_violation": [float(v.violation[0]), float(v.violation_reverse[0])],
             "chosen": None if v.best < 0 else {"pass": q + 1, "coarse_rank": int(np.sum(
                 passes[q]["chosen"].coarse > passes[q]["chosen"].coarse[j])), "exact": float(v.exact[v.best]),
                 "violation": [float(v.violation[v.best]), float(v.violation_reverse[v.best])]}}
-    if v.best <= 0:  # the answer stands (it passed, or nothing did): refined from its own hypothesis
+    if v.best <= 0:  # the answer stands (it won, or nothing passed): refined from its own hypothesis
         return answer, T0[0], T0[0], None, info
-    # a changed answer: its evidence against the candidates that disagree with it, after their ICP
-    Tv = v.T_target_source
-    e_r = rre_deg(Tv[:, :3, :3], Tv[v.best, :3, :3][None])
-    e_t = rte(Tv[:, :3, 3], Tv[v.best, :3, 3][None])
-    other = ((e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)) & v.passed  # the others passed are scored
+    # a replaced answer: its evidence against the candidates that disagree with it, after their ICP
+    other &= v.passed  # (only those that passed are scored)
     pq = passes[q]
     ranking = {"score": float(v.exact[v.best]),
                "score_runner_up": float(v.exact[other].max()) if other.any() else 0.0,
