@@ -75,11 +75,27 @@ def test_among_candidates_that_pass_the_best_scored_wins(scans):
     source, target, T = scans
     a = make_T(rotation_z(2.0), [0.5, 0.0, 0.0]) @ T
     b = make_T(rotation_z(-2.0), [0.0, 0.5, 0.0]) @ T
-    for prefer, best in ((a[:3, 3], 0), (b[:3, 3], 1)):
+    for prefer in (a[:3, 3], b[:3, 3]):
         # both converge to the right answer; the fixed score of where each ended decides
-        v = _verify([a, b], source, target, FixedScorer(prefer=prefer))
+        v = _verify([a, b], source, target, FixedScorer(prefer=prefer), answer_first=False)
         assert v.passed.all()
         assert v.best == int(np.argmax(v.exact))
+
+
+def test_an_answer_that_passes_stands_and_nothing_else_is_refined(scans):
+    """answer_first (the default): the answer (candidate 0) is tested first; when it passes it
+    stands, even against a better-scored candidate, and the others are not refined."""
+    source, target, T = scans
+    answer = make_T(rotation_z(2.0), [0.5, 0.0, 0.0]) @ T
+    other = make_T(rotation_z(-2.0), [0.0, 0.5, 0.0]) @ T
+    scorer = FixedScorer(prefer=other[:3, 3])
+    v = _verify([answer, other], source, target, scorer)
+    assert v.best == 0 and v.passed.tolist() == [True, False]
+    assert np.isfinite(v.T_target_source[0]).all() and np.isnan(v.T_target_source[1]).all()
+    assert np.isnan(v.violation[1]) and np.isnan(v.exact[1]) and scorer.calls == [1]
+    wrong = make_T(rotation_z(180.0), np.zeros(3)) @ T  # a failing answer: the others are tried
+    v = _verify([wrong, answer, other], source, target, FixedScorer(prefer=other[:3, 3]))
+    assert v.passed.tolist() == [False, True, True] and v.best == 2
 
 
 def test_a_flip_is_refused_by_its_tilt(scans):
@@ -150,8 +166,10 @@ def test_the_pipeline_verifies_an_unsure_pair_and_an_answer_that_stands_is_uncha
         assert rre <= 1.5 and rte <= 0.6, (rre, rte)
     assert not v["changed"] or v["replaced"]  # a changed answer is a replaced one (in another basin)
     if not v["replaced"]:
-        np.testing.assert_array_equal(on.T_target_source, off.T_target_source)
-        assert on.score == off.score and on.p_correct == off.p_correct
+        # (ICP's threaded sums differ in the last bits from run to run: ~1e-19 here)
+        np.testing.assert_allclose(on.T_target_source, off.T_target_source, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(on.T_target_source_coarse, off.T_target_source_coarse)
+        assert on.score == off.score and on.p_correct == pytest.approx(off.p_correct, abs=1e-9)
     else:
         assert v["chosen"]["exact"] == on.score
 

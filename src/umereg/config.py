@@ -189,6 +189,10 @@ class VerificationConfig(_Section):
     max_tilt_deg: float = Field(
         90.0, gt=0, le=180, description="and may tilt the source's up axis at most this far from the target's (a "
                                         "flip onto the other's ground shows no violation: > 90 deg)")
+    answer_first: bool = Field(
+        True, description="test the answer first and keep it when it passes (the other candidates are then not "
+                          "refined): on the full LoKITTI- and RotKITTI-style lists every answer the verification "
+                          "fixed was one that failed the test (docs/failures.md)")
 
 
 class RegistrationConfig(_Section):

@@ -1,7 +1,7 @@
 """The registration pipeline: composes the stages, data flowing one way.
 
     SEM -> coloring -> keypoints -> UME descriptors -> d_pF matching -> RTUME
-        -> PC-FCHT selection -> ICP refinement
+        -> PC-FCHT selection -> free-space verification (unsure pairs) -> ICP refinement
 
 The stages up to the descriptors (and the ICP index) depend on one cloud only: the
 ``Registrar`` runs them once per cloud (``prepare``) and keeps them in a
@@ -12,8 +12,11 @@ on whether its clouds were prepared beforehand.
 
 A pair runs in one to three passes (``keypoints.first_pass``): few keypoints and hypotheses
 first, all of them only when the first pass's best hypotheses disagree, and more hypotheses
-over those keypoints when the second pass's disagree too. The result's
-``p_correct`` / ``verdict`` come from ``umereg.trust`` on the signals of the chosen answer.
+over those keypoints when the second pass's disagree too. When the first pass was unsure
+and the clouds are sensor-frame scans (``config.sensor_frame``), ``umereg.verification``
+re-checks the answer against the best hypotheses of every pass (cheap wide ICP, free-space
+test, exact score) and may replace it. The result's ``p_correct`` / ``verdict`` come from
+``umereg.trust`` on the signals of the chosen answer.
 
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean
 of its SEM points; every later stage works in those local frames, and the final transform
@@ -609,12 +612,15 @@ def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: 
                cfg.refinement.max_correspondence, vcfg, n_threads)
     q, j = cands[max(v.best, 0)]
     Tv = v.T_target_source
-    e_r = rre_deg(Tv[:, :3, :3], Tv[max(v.best, 0), :3, :3][None])
-    e_t = rte(Tv[:, :3, 3], Tv[max(v.best, 0), :3, 3][None])
+    tested = np.isfinite(Tv[:, 0, 0])  # (the answer first: the others only when it failed)
+    e_r, e_t = np.full(len(Tv), np.inf), np.full(len(Tv), np.inf)
+    e_r[tested] = rre_deg(Tv[tested, :3, :3], Tv[max(v.best, 0), :3, :3][None])
+    e_t[tested] = rte(Tv[tested, :3, 3], Tv[max(v.best, 0), :3, 3][None])
     other = (e_r > sel.agree_rre_deg) | (e_t > sel.agree_rte_m)  # candidates that disagree with the winner
     # "changed": the answer is another one (outside the agreement box of the old answer, both after
     # the wide ICP); a winner inside it is the same answer, refined from a better start
-    info = {"candidates": len(cands), "passed": int(v.passed.sum()), "replaced": v.best > 0,
+    info = {"candidates": len(cands), "refined": int(tested.sum()), "passed": int(v.passed.sum()),
+            "replaced": v.best > 0,
             "changed": bool(v.best > 0 and other[0]),
             "answer_violation": [float(v.violation[0]), float(v.violation_reverse[0])],
             "chosen": None if v.best < 0 else {"pass": q + 1, "coarse_rank": int(np.sum(

@@ -18,10 +18,13 @@ class RegistrationResult:
         4x4 float64 rigid transform mapping source points into the target frame
         (x_target = R x_source + t), after refinement.
     T_target_source_coarse:
-        The selected RTUME hypothesis before refinement.
+        The selected RTUME hypothesis before refinement (the verification's choice, when it
+        replaced the answer).
     score:
         PC-FCHT feature-correlation score of the selected hypothesis (higher is better;
-        comparable between hypotheses of one pair, not across pairs).
+        comparable between hypotheses of one pair, not across pairs); when the free-space
+        verification replaced the answer (``info["verification"]["replaced"]``), the exact
+        score of the replacement after its wide ICP.
     confidence:
         In [0, 1]: the share of the ten best-scoring hypotheses that agree with the selected
         one within (selection.agree_rre_deg, selection.agree_rte_m), i.e. (5 deg, 2 m) outdoors.
@@ -32,7 +35,8 @@ class RegistrationResult:
         Number of RTUME hypotheses scored.
     timings:
         Seconds per stage (``sem``, ``coloring``, ``keypoints``, ``descriptors``,
-        ``matching``, ``estimation``, ``selection``, ``refinement``, ``total``).
+        ``matching``, ``estimation``, ``selection``, ``verification`` (unsure pairs only),
+        ``refinement``, ``total``).
     fitness:
         Share of (voxelised) source points with a target point within
         ``refinement.max_correspondence`` after the final transform.

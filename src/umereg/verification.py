@@ -15,7 +15,11 @@ beams passed freely; a right one does not. So, for an unsure pair, each candidat
 3. scored exactly by the pass's PC-FCHT scorer (its ``fine_points``) if it passed;
 
 and the best-scored candidate that passes becomes the answer (none passes: the answer
-stays). The pipeline then refines it as any answer.
+stays). With ``answer_first`` (the default) the answer is tested first and, when it
+passes, stands without the other candidates being refined: on the full LoKITTI- and
+RotKITTI-style lists no answer that passed was ever improved on (docs/failures.md), and a
+pair whose answer passes then costs one wide ICP. The pipeline refines the result as any
+answer.
 
 Only for single-viewpoint scans in their sensors' frames (``RegistrationConfig.sensor_frame``).
 """
@@ -35,9 +39,10 @@ __all__ = ["VerificationResult", "verify"]
 
 @dataclass
 class VerificationResult:
-    T_target_source: np.ndarray  # (C, 4, 4) the candidates after the wide ICP
+    T_target_source: np.ndarray  # (C, 4, 4) the candidates after the wide ICP (NaN: not refined)
     exact: np.ndarray  # (C,) exact PC-FCHT score at those transforms (NaN: not scored, it failed the tests)
-    violation: np.ndarray  # (C,) share of the source's tested points in the target's free space (NaN: none seen)
+    violation: np.ndarray  # (C,) share of the source's tested points in the target's free space (NaN: none
+    #                        seen, or not refined)
     violation_reverse: np.ndarray  # (C,) the same, target points in the source's free space
     tilt_deg: np.ndarray  # (C,) angle between the two up axes
     passed: np.ndarray  # (C,) bool: within max_violation both ways and max_tilt_deg
@@ -57,20 +62,29 @@ def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer,
     if T0.ndim != 3 or T0.shape[1:] != (4, 4) or len(T0) == 0:
         raise ValueError(f"T_candidates must be (C, 4, 4) with C >= 1, got shape {T0.shape}")
     n = len(T0)
-    T = np.stack([wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
-                           config.max_iterations, n_threads) for c in range(n)])
+    T = np.full((n, 4, 4), np.nan)
+    viol, viol_rev, tilt = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     image_target = range_image(target.points, target_sensor, d, freespace)
     image_source = range_image(source.points, source_sensor, d, freespace)
-    viol = np.full(n, np.nan)
-    viol_rev = np.full(n, np.nan)
-    tilt = np.full(n, np.nan)
-    for c in range(n):
+
+    def test(c: int) -> bool:
+        T[c] = wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
+                        config.max_iterations, n_threads)
         viol[c], _ = violations(source.points, T[c], target_sensor, image_target, d, freespace)
         viol_rev[c], _ = violations(target.points, np.linalg.inv(T[c]), source_sensor, image_source, d, freespace)
         tilt[c] = tilt_deg(T[c])
-    with np.errstate(invalid="ignore"):  # NaN compares false: not passed
-        passed = (viol <= config.max_violation) & (viol_rev <= config.max_violation) & (tilt <= config.max_tilt_deg)
+        with np.errstate(invalid="ignore"):  # NaN compares false: not passed
+            return bool(viol[c] <= config.max_violation and viol_rev[c] <= config.max_violation
+                        and tilt[c] <= config.max_tilt_deg)
+
+    passed = np.zeros(n, bool)
     exact = np.full(n, np.nan)  # only the candidates that passed are scored (the costly part)
+    if config.answer_first and test(0):  # the answer passes: it stands, nothing else is refined
+        passed[0] = True
+        exact[0] = scorer.score(T[:1, :3, :3], T[:1, :3, 3], scorer.config.fine_points)[0]
+        return VerificationResult(T, exact, viol, viol_rev, tilt, passed, 0)
+    for c in range(1 if config.answer_first else 0, n):
+        passed[c] = test(c)
     if passed.any():
         exact[passed] = scorer.score(T[passed, :3, :3], T[passed, :3, 3], scorer.config.fine_points)
     passed &= np.isfinite(exact)
