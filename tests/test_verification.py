@@ -92,7 +92,7 @@ def test_an_answer_that_passes_stands_and_nothing_else_is_refined(scans):
     v = _verify([answer, other], source, target, scorer)
     assert v.best == 0 and v.passed.tolist() == [True, False]
     assert np.isfinite(v.T_target_source[0]).all() and np.isnan(v.T_target_source[1]).all()
-    assert np.isnan(v.violation[1]) and np.isnan(v.exact[1]) and scorer.calls == [1]
+    assert np.isnan(v.violation[1]) and np.isnan(v.exact).all() and scorer.calls == []  # nothing to rank
     wrong = make_T(rotation_z(180.0), np.zeros(3)) @ T  # a failing answer: the others are tried
     v = _verify([wrong, answer, other], source, target, FixedScorer(prefer=other[:3, 3]))
     assert v.passed.tolist() == [False, True, True] and v.best == 2

@@ -172,10 +172,11 @@ class VerificationConfig(_Section):
     """Free-space verification of unsure answers (``umereg.verification``).
 
     When a pair's first pass is unsure (a second pass ran, or a single pass's confidence is
-    below ``selection.accept_confidence``) and ``sensor_frame`` holds, the ``top_k`` best
-    hypotheses of each pass by coarse score, and the pipeline's answer, are refined with a
-    cheap wide ICP, scored exactly and tested for free-space violations; the best-scored
-    candidate that violates neither scan's free space becomes the answer (docs/failures.md)."""
+    below ``selection.accept_confidence``) and ``sensor_frame`` holds, the pipeline's answer
+    is refined with a cheap wide ICP and tested for free-space violations; when it fails
+    (or always, without ``answer_first``), the ``top_k`` best hypotheses of each pass by
+    coarse score get the same, those that pass are scored exactly, and the best-scored one
+    becomes the answer (docs/failures.md)."""
 
     enabled: bool = Field(True, description="verify unsure answers (acts only when sensor_frame is true)")
     top_k: int = Field(10, ge=1, description="hypotheses per pass, best by coarse score, that become candidates")

@@ -63,8 +63,8 @@ from umereg.selection import (
     select,
 )
 from umereg.ume.descriptors import local_ume
-from umereg.verification import verify
 from umereg.ume.distance import grassmann_bases, projection_vectors
+from umereg.verification import verify
 
 
 def _loaded_torch():

@@ -40,13 +40,14 @@ __all__ = ["VerificationResult", "verify"]
 @dataclass
 class VerificationResult:
     T_target_source: np.ndarray  # (C, 4, 4) the candidates after the wide ICP (NaN: not refined)
-    exact: np.ndarray  # (C,) exact PC-FCHT score at those transforms (NaN: not scored, it failed the tests)
+    exact: np.ndarray  # (C,) exact PC-FCHT score at those transforms (NaN: not scored - it failed the
+    #                    tests, or it is an answer that passed with answer_first)
     violation: np.ndarray  # (C,) share of the source's tested points in the target's free space (NaN: none
     #                        seen, or not refined)
     violation_reverse: np.ndarray  # (C,) the same, target points in the source's free space
     tilt_deg: np.ndarray  # (C,) angle between the two up axes
     passed: np.ndarray  # (C,) bool: within max_violation both ways and max_tilt_deg
-    best: int  # the best-scored candidate that passed; -1 when none did
+    best: int  # the best-scored candidate that passed (0 when answer_first and the answer passed); -1: none did
 
 
 def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer, source_sensor: np.ndarray,
@@ -79,9 +80,8 @@ def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer,
 
     passed = np.zeros(n, bool)
     exact = np.full(n, np.nan)  # only the candidates that passed are scored (the costly part)
-    if config.answer_first and test(0):  # the answer passes: it stands, nothing else is refined
+    if config.answer_first and test(0):  # the answer passes: it stands (unscored), nothing else is refined
         passed[0] = True
-        exact[0] = scorer.score(T[:1, :3, :3], T[:1, :3, 3], scorer.config.fine_points)[0]
         return VerificationResult(T, exact, viol, viol_rev, tilt, passed, 0)
     for c in range(1 if config.answer_first else 0, n):
         passed[c] = test(c)
