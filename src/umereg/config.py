@@ -192,8 +192,8 @@ class VerificationConfig(_Section):
                                         "flip onto the other's ground shows no violation: > 90 deg)")
     answer_first: bool = Field(
         True, description="test the answer first and keep it when it passes (the other candidates are then not "
-                          "refined): on the full LoKITTI- and RotKITTI-style lists every answer the verification "
-                          "fixed was one that failed the test (docs/failures.md)")
+                          "refined): on every synthetic list, each answer the verification fixed was one that "
+                          "failed the test (docs/failures.md)")
 
 
 class RegistrationConfig(_Section):

@@ -16,9 +16,9 @@ beams passed freely; a right one does not. So, for an unsure pair, each candidat
 
 and the best-scored candidate that passes becomes the answer (none passes: the answer
 stays). With ``answer_first`` (the default) the answer is tested first and, when it
-passes, stands without the other candidates being refined: on the full LoKITTI- and
-RotKITTI-style lists no answer that passed was ever improved on (docs/failures.md), and a
-pair whose answer passes then costs one wide ICP. The pipeline refines the result as any
+passes, stands without the other candidates being refined: on every synthetic list, no
+answer that passed was ever improved on (docs/failures.md), and a pair whose answer passes
+then costs one wide ICP. The pipeline refines the result as any
 answer.
 
 Only for single-viewpoint scans in their sensors' frames (``RegistrationConfig.sensor_frame``).
