@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from umereg.benchmarks.anatomy import NEAR, analyse, markdown, summarise
 from umereg.config import preset
@@ -33,3 +34,12 @@ def test_anatomy_of_a_registered_pair_and_of_one_with_the_truth_moved():
     assert summary["failures_near_icp_ok"] == int(bool(bad["near_icp_ok"]))
     table = markdown(summarise(rows))
     assert "| demo | 2 | 50.0 % |" in table and "near hypothesis" in table
+
+
+def test_compare_refuses_a_folder_that_is_not_a_finished_run(tmp_path, capsys):
+    from umereg.benchmarks.anatomy import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--compare", str(tmp_path / "nothing"), str(tmp_path)])
+    assert e.value.code == 2
+    assert "folders with rows.jsonl" in capsys.readouterr().err

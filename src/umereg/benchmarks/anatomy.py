@@ -235,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="print before/after tables of two finished runs (no registration)")
     a = ap.parse_args(argv)
     if a.compare:
+        missing = [str(f) for f in a.compare if not (f / "rows.jsonl").is_file()]
+        if missing:
+            ap.error(f"--compare needs two finished runs (folders with rows.jsonl); not one: {', '.join(missing)}")
         print(compare_markdown(*a.compare))
         return 0
     if a.out is None:
