@@ -281,6 +281,31 @@ def test_sigterm_during_train_leaves_a_resumable_checkpoint(tmp_path):
     assert torch.load(out / "last.pt", weights_only=False)["step"] == ck["step"] + 2
 
 
+def test_world_grouped_order_builds_each_world_once_per_window_and_keeps_every_pair():
+    from types import SimpleNamespace
+
+    import pytest
+
+    from umereg.errors import InputError
+    from umereg.training.data import world_grouped
+
+    worlds = [3, 1, 3, 2, 1, 3, 2, 2, 1, 3]
+    specs = [SimpleNamespace(world_seed=w) for w in worlds]
+    order = [9, 0, 4, 1, 7, 2, 5, 3, 8, 6]  # need order: worlds 3 3 1 1 2 3 3 2 1 2
+    assert world_grouped(order, specs, lookahead=1) == order
+    out = world_grouped(order, specs, lookahead=4)
+    assert sorted(out) == sorted(order)
+    # windows of 4: 9 pulls in 0 (world 3), 4 pulls in 1 (world 1), 7 pulls in 3 (world 2,
+    # 3 places on) but not 6 (5 places on), 2 pulls in 5 (world 3)
+    assert out == [9, 0, 4, 1, 7, 3, 2, 5, 8, 6]
+    full = world_grouped(order, specs, lookahead=len(order))
+    assert [worlds[i] for i in full] == [3, 3, 3, 3, 1, 1, 1, 2, 2, 2]
+    # specs without a world (indoor) keep the order
+    assert world_grouped(order, [SimpleNamespace(scene_seed=0)] * 10, lookahead=4) == order
+    with pytest.raises(InputError):
+        world_grouped(order, specs, lookahead=0)
+
+
 def test_pairs_are_generated_in_the_order_a_resumed_run_needs_them(tmp_path):
     from umereg.training.config import DataConfig
     from umereg.training.data import PairSource

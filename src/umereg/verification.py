@@ -1,4 +1,4 @@
-"""Free-space verification of an unsure answer (docs/failures.md, "Refine the top 10").
+"""Free-space verification of an unsure answer (docs/failures.md, "Free-space verification as a stage").
 
 On far, low-overlap pairs the PC-FCHT winner is often a symmetric wrong answer - the
 road the other way (~180 deg), a quarter turn, or the right road shifted tens of metres

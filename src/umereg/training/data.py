@@ -29,6 +29,7 @@ their cache keys) are unchanged.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 import multiprocessing as mp
@@ -233,6 +234,32 @@ def spec_from_dict(d: dict, cfg: DataConfig):
     return PairSpec(**d)
 
 
+def world_grouped(order: list[int], specs: list, lookahead: int = 480) -> list[int]:
+    """``order`` rearranged for generation: walking it, the first pair of a world pulls in
+    the other pairs of that world among the next ``lookahead`` entries, so the world (1.8 s
+    of a 2.5 s LiDAR pair here) is built once for all of them (``cached_world`` keeps only
+    the latest two). Every index stays, none moves later than ``lookahead`` places' worth of
+    pairs of its own world; specs without a ``world_seed`` (indoor) keep ``order``."""
+    if lookahead < 1:
+        raise InputError(f"lookahead must be >= 1, got {lookahead}")
+    if not order or not hasattr(specs[order[0]], "world_seed"):
+        return list(order)
+    at: dict[int, list[int]] = {}  # world -> its positions in order, ascending
+    for pos, i in enumerate(order):
+        at.setdefault(int(specs[i].world_seed), []).append(pos)
+    done = np.zeros(len(order), dtype=bool)
+    out: list[int] = []
+    for a, i in enumerate(order):
+        if done[a]:
+            continue
+        positions = at[int(specs[i].world_seed)]
+        for b in positions[bisect.bisect_left(positions, a):bisect.bisect_left(positions, a + lookahead)]:
+            if not done[b]:
+                done[b] = True
+                out.append(order[b])
+    return out
+
+
 def _generate_worker(specs: list[dict], cfg_json: str, root: str) -> None:  # pragma: no cover - subprocess
     import torch
 
@@ -286,7 +313,9 @@ class PairSource:
         bg = cfg.generate_in_background if background is None else background
         # the background worker makes the missing pairs in the order the run needs them from
         # start_step on (a run resumed on a fresh machine would otherwise wait for most of the cache)
-        missing = [asdict(self.specs[i]) for i in self.need_order(start_step) if not self.cache.has(self.keys[i])]
+        # (grouped by world within a window: the world is most of a pair's cost)
+        missing = [asdict(self.specs[i]) for i in world_grouped(self.need_order(start_step), self.specs)
+                   if not self.cache.has(self.keys[i])]
         if bg and missing:
             ctx = mp.get_context("spawn")
             self._proc = ctx.Process(target=_generate_worker, args=(missing, cfg.model_dump_json(), str(self.cache.root)),
@@ -457,7 +486,7 @@ def generate_cli(argv: list[str] | None = None) -> None:  # pragma: no cover - h
     for split, n in (("val", cfg.data.n_val_pairs), ("train", cfg.data.n_pairs)):
         src = PairSource(cfg.data, cfg.seed, split, n, background=False, log=print)
         mine = set(src.shard(k, n_shards))
-        for i in (j for j in src.need_order(from_step) if j in mine):
+        for i in (j for j in world_grouped(src.need_order(from_step), src.specs) if j in mine):
             t0 = time.time()
             p = src.pair(i)
             if p is not None:
