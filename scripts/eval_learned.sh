@@ -11,7 +11,7 @@ echo "=== held-out simulated pairs $(date +%T)"
 from umereg.training.train import compare_on_sim
 compare_on_sim('learned', '$W', '$OUT/heldout_sim.json', 'runs/heldout_sim/pairs', n=20)"
 echo "=== real KITTI, 21 pairs x (as given + 5 yaws) $(date +%T)"
-.venv/bin/python scripts/eval_kitti_pairs.py --out "$OUT/kitti21x6" --yaw-trials 5 --coloring learned --weights "$W"
+.venv/bin/umereg bench-kitti-pairs --out "$OUT/kitti21x6" --yaw-trials 5 --coloring learned --weights "$W" --quiet
 echo "=== synthetic benchmark subset $(date +%T)"
 for spec in "kitti 14" "rotkitti 12" "lokitti 12"; do
   set -- $spec

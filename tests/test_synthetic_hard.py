@@ -1,5 +1,5 @@
 """The hard synthetic lists (``synthetic_hard_v1``: tilted, fov, beams32, beams16), the wide
-summary bins and the real-KITTI variants of scripts/eval_kitti_pairs.py.
+summary bins (the real-KITTI variants: tests/test_kitti_pairs.py).
 
 The build test uses a tiny variant of the spec (one 16-frame sequence of the cheap
 16-beam sensor in world 1003, every list on it): ~5 s for the first build (world
@@ -8,9 +8,7 @@ generation), ~2 s for the second.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,10 +27,6 @@ from umereg.benchmarks.synthetic import (
     tilt_roll_pitch,
 )
 from umereg.errors import InputError
-from umereg.geometry import invert_T, rotation_angle_deg, transform_points
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def tiny_spec(version: str = "hard_tiny") -> dict:
     lists = {}
@@ -189,30 +183,3 @@ def test_summary_wide_bins():
     assert {b: v["n_pairs"] for b, v in s["by_overlap_wide"].items()} == {"[0,0.3)": 2, "[0.3,0.5)": 1, "[0.5,1]": 2}
     assert s["by_overlap_wide"]["[0,0.3)"]["rr_normal"] == pytest.approx(0.5)
     assert "by_overlap_wide" not in summarize([{k: v for k, v in r.items() if k != "metadata"} for r in recs])
-
-
-def _eval_script():
-    spec = importlib.util.spec_from_file_location("eval_kitti_pairs", ROOT / "scripts" / "eval_kitti_pairs.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_eval_kitti_variants():
-    ev = _eval_script()
-    rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(-40, 40, (5000, 2)), rng.uniform(-2, 3, 5000)])
-    cut, S, info = ev.apply_variant(pts, "fov180", np.random.default_rng(3))
-    az = (np.degrees(np.arctan2(cut[:, 1], cut[:, 0])) - info["fov_centre_deg"] + 180) % 360 - 180
-    assert np.abs(az).max() <= 90.0 and 0.4 < len(cut) / len(pts) < 0.6 and np.allclose(S, np.eye(4))
-    tilted, S, info = ev.apply_variant(pts, "tilt15", np.random.default_rng(3))
-    assert rotation_angle_deg(S[:3, :3]) == pytest.approx(15.0)
-    axis = np.array([np.cos(np.radians(info["tilt_axis_azimuth_deg"])), np.sin(np.radians(info["tilt_axis_azimuth_deg"])), 0])
-    np.testing.assert_allclose(S[:3, :3] @ axis, axis, atol=1e-12)  # about a horizontal axis
-    T_gt = np.eye(4)
-    T_gt[:3, 3] = [5.0, 1.0, 0.2]
-    T = T_gt @ invert_T(S)  # the script's GT of the tilted source
-    np.testing.assert_allclose(transform_points(T, tilted), transform_points(T_gt, pts), atol=1e-9)
-    same, S, info = ev.apply_variant(pts, "none", np.random.default_rng(3))
-    assert same is pts and info == {}
-    assert ev.distance_bin(9.9) == "[0,10)" and ev.distance_bin(30.0) == "[30,50)" and ev.distance_bin(60) is None

@@ -4,7 +4,7 @@
         --keypoints 2000 3000 5000 7000 10000 --hypotheses 500 1000 2500 --precision fp32 bf16
 
 Problems: the real KITTI pairs of ``../shared/data/kitti`` as given and with random yaws
-in [30, 180] deg on the source (the protocol of ``scripts/eval_kitti_pairs.py``, same
+in [30, 180] deg on the source (the protocol of ``umereg bench-kitti-pairs``, same
 seed). Each cloud is prepared once with the largest keypoint count; a setting with fewer
 keypoints uses :meth:`PreparedCloud.with_keypoints`, which is exactly what preparing with
 that count would give (the keypoints are a prefix of one seeded draw). The preparation's

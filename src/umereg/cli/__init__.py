@@ -14,6 +14,7 @@ from umereg.cli.app import app, main  # noqa: F401
 from umereg.cli import register_cmd  # noqa: E402,F401
 from umereg.cli import demo_cmd  # noqa: E402,F401
 from umereg.cli import bench_cmd  # noqa: E402,F401
+from umereg.cli import kitti_pairs_cmd  # noqa: E402,F401
 from umereg.cli import sem_cmd  # noqa: E402,F401
 from umereg.cli import simulate_cmd  # noqa: E402,F401
 from umereg.cli import train_cmd  # noqa: E402,F401
