@@ -267,7 +267,7 @@ def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
             "refinement.max_correspondence": 0.2 * s,
             "refinement.coarse_correspondences": tuple(d * s for d in base.refinement.coarse_correspondences),
             "refinement.voxel_size": rho,
-            "verification.voxel_size": 1.2 * s,
+            "verification.voxel_size": base.verification.voxel_size * s,
             "verification.correspondences": tuple(d * s for d in base.verification.correspondences),
             "coloring.geometric_scales": tuple(r * s for r in base.coloring.geometric_scales),
             **counts,
