@@ -14,7 +14,8 @@ import time
 import pytest
 
 HEAVY = ("torch", "numba", "scipy", "numpy", "pydantic", "rich", "umereg.pipeline", "umereg.api")
-COMMANDS = ("register", "demo", "bench", "compare", "make-benchmark", "sem", "simulate", "train", "warmup", "bench-speed")
+COMMANDS = ("register", "demo", "bench", "compare", "make-benchmark", "sem", "simulate", "train", "warmup", "bench-speed",
+            "bench-kitti-pairs", "bench-scaling")
 
 
 def _loaded_after(code: str) -> set[str]:

@@ -15,7 +15,7 @@ order left) and moved by a UTM-size offset, so ``sem.method=auto`` takes the uno
   with the load average; results to JSON, ``plot_scaling`` draws seconds vs points.
 * ``time_scan_to_map`` — a KITTI scan registered against the six-scan map, per stage.
 
-``scripts/bench_scaling.py`` is the command-line wrapper. Nothing in the stages imports this.
+``umereg bench-scaling`` (``umereg.cli.scaling_cmd``) is the command line. Nothing in the stages imports this.
 """
 
 from __future__ import annotations
@@ -341,7 +341,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     if args.one:
         print(json.dumps(measure_prep(args.one, args.preset, args.repeat)))
         return 0
-    ap.error("use scripts/bench_scaling.py for the sweep")
+    ap.error("use umereg bench-scaling for the sweep")
     return 2
 
 

@@ -21,7 +21,7 @@ method reports them (``extras["timings"]`` and ``extras["cpu_times"]`` or, for u
 the whole measurement and SIGCONT afterwards, always (``finally``; SIGTERM and SIGHUP are
 turned into KeyboardInterrupt meanwhile so they reach it too).
 
-Entry points: :func:`run_speed_benchmark` and ``umereg bench-speed`` (``scripts/bench_speed.py``).
+Entry points: :func:`run_speed_benchmark` and ``umereg bench-speed``.
 """
 
 from __future__ import annotations

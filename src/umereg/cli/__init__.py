@@ -20,5 +20,6 @@ from umereg.cli import simulate_cmd  # noqa: E402,F401
 from umereg.cli import train_cmd  # noqa: E402,F401
 from umereg.cli import warmup_cmd  # noqa: E402,F401
 from umereg.cli import bench_speed_cmd  # noqa: E402,F401
+from umereg.cli import scaling_cmd  # noqa: E402,F401
 from umereg.cli import batch_cmd  # noqa: E402,F401
 from umereg.cli import loops_cmd  # noqa: E402,F401
