@@ -278,3 +278,22 @@ def test_evaluate_scores_the_shipped_model_on_held_out_rows(tmp_path, capsys):
     assert "val_real" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no held-out rows"):
         main(["evaluate", "--rows", str(tmp_path / "empty")])
+
+
+def test_trust_rows_can_be_built_with_a_candidate_network(tmp_path):
+    # re-validating a candidate checkpoint: the rows' registrar takes its weights, and a
+    # missing file is an error before anything registers
+    import shutil
+
+    from umereg.coloring.factory import packaged_weights
+    from umereg.training.trust_data import _registrar
+
+    candidate = tmp_path / "candidate.pt"
+    shutil.copy(packaged_weights("outdoor"), candidate)
+    _, cfg = _registrar(voxel_sem=False, weights=candidate)
+    assert cfg.coloring.kind == "learned" and cfg.coloring.weights == str(candidate)
+    assert cfg.n_threads == 1
+    _, cfg = _registrar(voxel_sem=False)
+    assert cfg.coloring.weights is None  # the packaged network
+    with pytest.raises(FileNotFoundError, match="weights file not found"):
+        _registrar(voxel_sem=False, weights=tmp_path / "missing.pt")

@@ -98,12 +98,18 @@ def load_rows(paths: Iterable[Path]) -> list[dict]:
     return out
 
 
-def _registrar(voxel_sem: bool):
+def _registrar(voxel_sem: bool, weights: str | Path | None = None):
+    """The registrar the rows are built with: the outdoor preset, one thread; ``weights``: a
+    learned-coloring checkpoint instead of the packaged one (to re-validate a candidate)."""
     import umereg
 
     over = {"n_threads": 1}
     if voxel_sem:
         over["sem.method"] = "voxel"
+    if weights is not None:
+        if not Path(weights).is_file():
+            raise FileNotFoundError(f"weights file not found: {weights}")
+        over.update({"coloring.kind": "learned", "coloring.weights": str(weights)})
     cfg = umereg.preset("outdoor").with_overrides(**over)
     return umereg.Registrar(cfg), cfg
 
@@ -266,13 +272,14 @@ def _raw_groups(n_groups: int, seed: int, log, configs=(Path("configs/train_outd
         yield members, load
 
 
-def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: bool = True) -> None:
+def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: bool = True,
+                weights: str | Path | None = None) -> None:
     """``train`` (raw simulated scans, full pipeline) or ``train_sem`` (cached SEM points)."""
     from umereg.geometry import invert_T
 
     part = "train" if raw else "train_sem"
     rows = Rows(out / f"{part}.jsonl")
-    reg, _ = _registrar(voxel_sem=not raw)
+    reg, _ = _registrar(voxel_sem=not raw, weights=weights)
     groups = _raw_groups(n_groups, seed, log) if raw else _sem_groups(n_groups, seed, log)
     for g, (members, load) in enumerate(groups):
         if budget.spent():
@@ -341,7 +348,7 @@ def build_train(out: Path, n_groups: int, seed: int, budget: _Budget, log, raw: 
 
 
 def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, group_size: int = 8,
-                    negatives: int = 4) -> None:
+                    negatives: int = 4, weights: str | Path | None = None) -> None:
     """``negatives``: per group of ``group_size`` pairs, up to half of them same-sequence
     clouds > 120 m apart, the rest cross-sequence (the clouds are prepared already: a
     negative costs only the pair's matching, selection and ICP)."""
@@ -362,7 +369,7 @@ def build_val_synth(out: Path, n_pairs: int, seed: int, budget: _Budget, log, gr
     order = rng.permutation(len(chosen))
     chosen = [chosen[int(i)] for i in order]
     log(f"val_synth: {len(chosen)} pairs from {root}")
-    reg, _ = _registrar(voxel_sem=False)
+    reg, _ = _registrar(voxel_sem=False, weights=weights)
 
     def world_pose(pair, which: str) -> np.ndarray:
         seq = pair.metadata["sequence"]
@@ -494,9 +501,10 @@ def _real_problems(seed: int, kitti_root: Path = KITTI_ROOT):
                    {"source": f"synthetic_v1 kitti {sy.id}", "target": fb})
 
 
-def build_val_real(out: Path, seed: int, budget: _Budget, log, kitti_root: Path = KITTI_ROOT) -> None:
+def build_val_real(out: Path, seed: int, budget: _Budget, log, kitti_root: Path = KITTI_ROOT,
+                   weights: str | Path | None = None) -> None:
     rows = Rows(out / "val_real.jsonl")
-    reg, _ = _registrar(voxel_sem=False)
+    reg, _ = _registrar(voxel_sem=False, weights=weights)
     prep = _Prepared(reg)
     for rid, (skey, sload), (tkey, tload), T, kind, neg_type, meta in _real_problems(seed, kitti_root):
         if budget.spent():

@@ -1,6 +1,6 @@
 """Fit ``umereg.trust`` on the trust data set and report (issue "Answers you can trust").
 
-    python -m umereg.training.trust_fit build --part train|val_synth|val_real   # umereg.training.trust_data
+    python -m umereg.training.trust_fit build --part train|val_synth|val_real [--weights W]  # umereg.training.trust_data
     python -m umereg.training.trust_fit fit      # -> src/umereg/weights/trust_outdoor.json
     python -m umereg.training.trust_fit resignal # add signals new since a row was built (no registration)
     python -m umereg.training.trust_fit evaluate --rows DIR   # the shipped model on rebuilt held-out rows
@@ -423,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--negatives", type=int, default=4,
                    help="val_synth: non-overlapping pairs per group of 8 (half far in one sequence, half across)")
     b.add_argument("--cpu-budget", type=float, default=0.0, help="stop (between groups) after this many CPU s (0: none)")
+    b.add_argument("--weights", default=None,
+                   help="learned-coloring checkpoint to register with instead of the packaged one (re-validation)")
     rs = sub.add_parser("resignal", help="add the free-space signals to stored rows from their final transform "
                                          "(clouds regenerated, nothing registered)")
     rs.add_argument("--rows", default=str(ROWS_DIR))
@@ -450,12 +452,14 @@ def main(argv: list[str] | None = None) -> int:
         log = lambda msg: print(msg, flush=True)  # noqa: E731
         budget = _Budget(args.cpu_budget)
         out = Path(args.out)
+        if args.weights is not None and not Path(args.weights).is_file():
+            ap.error(f"--weights: file not found: {args.weights}")
         if args.part in ("train", "train_sem"):
-            build_train(out, args.groups, args.seed, budget, log, raw=args.part == "train")
+            build_train(out, args.groups, args.seed, budget, log, raw=args.part == "train", weights=args.weights)
         elif args.part == "val_synth":
-            build_val_synth(out, args.pairs, args.seed, budget, log, negatives=args.negatives)
+            build_val_synth(out, args.pairs, args.seed, budget, log, negatives=args.negatives, weights=args.weights)
         else:
-            build_val_real(out, args.seed, budget, log)
+            build_val_real(out, args.seed, budget, log, weights=args.weights)
         log(f"{args.part}: done, {budget.used:.0f} CPU s")
         return 0
     if args.cmd == "resignal":
