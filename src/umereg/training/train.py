@@ -763,18 +763,27 @@ def plot_curves(records: list[dict], path: str | os.PathLike, reference: dict | 
         vs = [r["step"] for r in va]
         names = {"inlier_ratio": "mutual-NN inlier ratio", "hyp_share": "hypotheses within (5 deg, 0.6 m)",
                  "rr": "RR (1.5 deg, 0.6 m)", **(labels or {})}
+        # RR (a few pairs: steps of 25 % or so) on its own axis, so that the shares of a few
+        # per cent stay readable
+        ax_rr = ax.twinx()
         for key, col in (("inlier_ratio", "tab:blue"), ("hyp_share", "tab:orange"), ("rr", "tab:green")):
-            lab = names[key]
+            lab = names[key] + (" (right axis)" if key == "rr" else "")
+            target = ax_rr if key == "rr" else ax
             pts = [(s, r.get(key)) for s, r in zip(vs, va) if r.get(key) is not None]
             if pts:
-                ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-", color=col, label=lab)
+                target.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-" if key != "rr" else "s--",
+                            color=col, label=lab, ms=4)
             if reference and reference.get(key) is not None:
-                ax.axhline(100 * reference[key], color=col, ls="--", lw=1)
+                target.axhline(100 * reference[key], color=col, ls="--", lw=1)
+        ax_rr.set_ylim(-3, 103)
+        ax_rr.set_ylabel("RR %", color="tab:green")
+        ax.set_ylim(bottom=0)
+        handles = ax.get_legend_handles_labels()[0] + ax_rr.get_legend_handles_labels()[0]
+        if handles:
+            ax.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper left")
     ax.set_xlabel("step")
     ax.set_ylabel("%")
     ax.set_title("validation (held-out worlds)" + ("; dashed: geometric" if reference else ""))
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=8)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
