@@ -185,8 +185,14 @@ def test_ray_matches_local(kitti_list, inline_rows, tmp_path):
     assert summary["n_errors"] == 0
     assert summary["throughput"]["shared_clouds"] >= 1  # passed through the object store
     # the same answers; across processes with other BLAS thread pools the SVDs may differ in
-    # the last bit (seen on an AVX2-only CPU: T to 1e-15, the selection score to 1e-8)
+    # the last bit (seen on an AVX2-only CPU: T to 1e-15; the selection score, a float32
+    # correlation sum, to 1e-8 with the step-4000 network and to 2.5e-6 relative on one pair
+    # with the step-12000 one, the transform still equal to 5e-15)
     _assert_rows_close(_stable(read_rows(tmp_path / "rows.jsonl")), _stable(inline_rows))
+
+
+# relative tolerances of the keys that are float32 sums (the rest: rtol)
+_RTOL_FLOAT32_SUMS = {"score": 1e-5}
 
 
 def _assert_rows_close(rows, expected, rtol=1e-6, atol=1e-9):
@@ -195,8 +201,8 @@ def _assert_rows_close(rows, expected, rtol=1e-6, atol=1e-9):
         assert r.keys() == e.keys()
         for k in e:
             if isinstance(e[k], (float, list)) and e[k] is not None:
-                np.testing.assert_allclose(np.asarray(r[k], float), np.asarray(e[k], float), rtol=rtol, atol=atol,
-                                           err_msg=f"{e['id']} {k}")
+                np.testing.assert_allclose(np.asarray(r[k], float), np.asarray(e[k], float),
+                                           rtol=_RTOL_FLOAT32_SUMS.get(k, rtol), atol=atol, err_msg=f"{e['id']} {k}")
             else:
                 assert r[k] == e[k], (e["id"], k)
 
