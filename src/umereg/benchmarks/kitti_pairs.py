@@ -133,7 +133,8 @@ def run(root: Path, out: Path, config, yaw_trials: int = 1, variant: str = "none
     """Register every problem of :func:`problems` with ``config`` (a ``RegistrationConfig``);
     write ``results.jsonl``, ``summary.json`` and ``config.json`` under ``out``; return the summary."""
     import umereg
-    from umereg.geometry import invert_T, make_T, rotation_z, transform_points
+    from umereg.benchmarks.summary import json_clean
+    from umereg.geometry import invert_T, make_T, rotation_angle_deg, rotation_z, transform_points
     from umereg.io import read_points
     from umereg.metrics import registration_errors
 
@@ -175,10 +176,10 @@ def run(root: Path, out: Path, config, yaw_trials: int = 1, variant: str = "none
                        rte_coarse=float(rte_c), confidence=res.confidence, score=res.score, fitness=res.fitness,
                        p_correct=res.p_correct, verdict=res.verdict, time_s=wall, timings=res.timings, info=res.info,
                        variant=variant, distance_m=float(np.linalg.norm(T[:3, 3])),
-                       rotation_deg=float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))),
+                       rotation_deg=float(rotation_angle_deg(T[:3, :3])),
                        n_source_points=int(len(source)), **vinfo)
             rows.append(row)
-            fh.write(json.dumps(row, default=_jsonable) + "\n")
+            fh.write(json.dumps(json_clean(row)) + "\n")
             fh.flush()
             log(f"{src}->{tgt} yaw {yaw:7.1f}: RRE {rre:7.3f} RTE {rte:7.3f} (coarse {rre_c:6.2f}/{rte_c:6.2f}) "
                 f"conf {res.confidence:.2f} {wall:.1f}s")
@@ -190,11 +191,3 @@ def run(root: Path, out: Path, config, yaw_trials: int = 1, variant: str = "none
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
-
-def _jsonable(value):
-    """numpy scalars and arrays in a result's ``info`` as plain JSON values."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
