@@ -7,6 +7,7 @@ generous.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -128,6 +129,69 @@ def test_cython_blas_alone_is_a_no_op_once_scipy_linalg_is_imported():
         "print(json.dumps({'loaded': load_cython_blas_alone()}))\n"
     )
     assert out == {"loaded": False}
+
+
+_LIGHT_KERNELS = """
+import numba, numpy as np
+
+@numba.njit(cache=True, parallel=True)
+def psum(a):
+    s = 0.0
+    for i in numba.prange(a.shape[0]):
+        s += a[i] * 2.0
+    return s
+
+@numba.njit(cache=True)
+def strhash(s):
+    return hash(s + "!")  # a string made in the kernel: hashed with the process's hash secret
+
+@numba.njit(cache=True)
+def grow(n):
+    out = np.empty(0)
+    for k in range(n):
+        out = np.append(out, np.sqrt(k))
+    return out
+
+@numba.njit(cache=True)
+def rand(seed):
+    np.random.seed(seed)
+    return np.random.random()
+"""
+
+
+def test_light_cached_loads_load_and_compile_correctly(tmp_path):
+    """numba's disk-cache loads without the registry refresh (umereg.cli.startup): a fresh
+    process compiles kernels (parallel, string hashing, NRT allocation, random) with the
+    light path installed, a second one loads them from the cache through it; both answer
+    as numba does without it."""
+    (tmp_path / "lightmod.py").write_text(_LIGHT_KERNELS)
+    probe = (
+        "import json, sys\n"
+        f"sys.path.insert(0, {str(tmp_path)!r})\n"
+        "from umereg.cli.startup import light_cached_loads\n"
+        "light = light_cached_loads() if sys.argv[1] == 'light' else None\n"
+        "import numpy as np, lightmod\n"
+        "out = {'light': light, 'again': light_cached_loads() if light else None,\n"
+        "       'psum': lightmod.psum(np.arange(1000.0)), 'hash_ok': lightmod.strhash('umereg') == hash('umereg!'),\n"
+        "       'grow': float(lightmod.grow(5).sum()), 'rand': lightmod.rand(3)}\n"
+        "out['hits'] = sum(sum(f.stats.cache_hits.values()) for f in (lightmod.psum, lightmod.strhash, lightmod.grow,\n"
+        "                                                             lightmod.rand))\n"
+        "print(json.dumps(out))\n"
+    )
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONHASHSEED="7")
+
+    def run(mode: str) -> dict:
+        r = subprocess.run([sys.executable, "-c", probe, mode], capture_output=True, text=True, timeout=300, env=env)
+        assert r.returncode == 0, r.stderr
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    compiled, loaded, plain = run("light"), run("light"), run("full")
+    assert compiled["hits"] == 0 and loaded["hits"] == 4 and plain["hits"] == 4
+    assert compiled["light"] is True and compiled["again"] is True and plain["light"] is None
+    for out in (compiled, loaded, plain):
+        assert out["psum"] == 999_000.0 and out["hash_ok"] is True
+        assert out["grow"] == pytest.approx(sum(k ** 0.5 for k in range(5)), rel=1e-12)
+        assert out["rand"] == plain["rand"]
 
 
 def test_register_command_skips_scipy_linalg_and_freezes_gc(tmp_path):

@@ -244,7 +244,7 @@ def test_indoor_config_errors(tmp_path):
     with pytest.raises(InputError, match="validation.preset"):
         parse_train_config(_config_dict(tmp_path, **{"validation.preset": "cave"}))
     cfg = load_train_config("configs/train_indoor.json")
-    assert cfg.data.voxel_size == 0.025 and cfg.init_weights is None and cfg.state_dir == "training/indoor"
+    assert cfg.data.voxel_size == 0.025 and cfg.init_weights == "training/outdoor_hard/weights_last.pt" and cfg.state_dir == "training/indoor"
     assert cfg.data.n_pairs >= 2000 and len(cfg.data.world_seeds) >= 100
     smoke = load_train_config("configs/train_indoor_smoke.json")
     assert smoke.data.kind == "indoor" and smoke.steps <= 20

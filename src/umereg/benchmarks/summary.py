@@ -10,6 +10,8 @@
 * medians, mean CRE, timings (``median_time_s`` is the method's wall time per pair,
   loading excluded), the same for the coarse estimate when the method reports one;
 * ``by_rotation`` / ``by_distance`` / ``by_overlap`` — the same block per GT bin;
+  ``by_source_rotation`` (``as_given`` / ``rotated``) when the pairs come from
+  ``umereg bench --rotations N`` (``umereg.datasets.rotations``);
   ``by_distance_wide`` ([0,10), [10,20), [20,30), [30,50), [50,inf)) and
   ``by_overlap_wide`` ([0,0.3), [0.3,0.5), [0.5,1]) repeat it in the hard-pairs issue's
   wider bins (overlap ones only when the pairs' metadata has ``overlap``);
@@ -131,7 +133,21 @@ def summarize(records: Sequence[dict[str, Any]], kind: str | None = None, **info
     out["by_distance_wide"] = _binned(recs, "distance_m", DISTANCE_BINS_WIDE, kind)
     if any("overlap" in (r.get("metadata") or {}) for r in recs):
         out["by_overlap_wide"] = _binned(recs, "overlap", OVERLAP_BINS_WIDE, kind)
+    if any("rotation_trial" in (r.get("metadata") or {}) for r in recs):  # umereg bench --rotations
+        out["by_source_rotation"] = _by_trial(recs, kind)
     return json_clean(out)
+
+
+def _by_trial(recs: Sequence[dict[str, Any]], kind: str | None) -> dict[str, Any]:
+    """The pairs as given (trial 0) and with a turned source (trials >= 1), each summarised."""
+    out: dict[str, Any] = {}
+    for label, keep in (("as_given", lambda t: t == 0), ("rotated", lambda t: t > 0)):
+        sel = [r for r in recs if keep(int((r.get("metadata") or {}).get("rotation_trial", 0)))]
+        if sel:
+            b = _block(sel, kind)
+            out[label] = {k: b[k] for k in ("n_pairs", "rr_normal", "rr_strict", "rr_5deg_2m", "mrre", "mrte", "rr_rmse")
+                          if k in b}
+    return out
 
 
 def json_clean(obj: Any) -> Any:
@@ -203,4 +219,12 @@ def summary_table(summaries: Sequence[dict[str, Any]], labels: Sequence[str], ti
                 e = (s.get(group) or {}).get(b)
                 cells.append("–" if e is None else f"{fmt(e['rr_normal'], 'pct')} (n={e['n_pairs']})")
             table.add_row(f"RR normal, {title_} {b}", *cells)
+    for b, name in (("as_given", "as given"), ("rotated", "source rotated")):  # umereg bench --rotations
+        entries = [(s.get("by_source_rotation") or {}).get(b) for s in summaries]
+        if not any(entries):
+            continue
+        for key, what in (("rr_normal", "RR normal"), ("rr_rmse", "RR (RMSE < 0.2 m)")):
+            if any(e and e.get(key) is not None for e in entries):
+                table.add_row(f"{what}, {name}", *["–" if not e or e.get(key) is None else
+                                                   f"{fmt(e[key], 'pct')} (n={e['n_pairs']})" for e in entries])
     return table

@@ -45,6 +45,8 @@ def bench_command(
     seed: int = typer.Option(0, help="method seed"),
     limit: Optional[int] = typer.Option(None, help="only the first N pairs (of the --every selection)"),
     every: int = typer.Option(1, help="every K-th pair only (a stratified subset of lists sorted by bin)"),
+    rotations: int = typer.Option(0, help="also register each pair with its source turned by N random rotations (uniform on SO(3), seeded per pair)"),
+    rotation_deg: Optional[float] = typer.Option(None, help="with --rotations: turn about a random axis by this angle instead of uniformly"),
     workers: int = typer.Option(1, help="parallel worker processes (each gets threads // workers)"),
     threads: int = typer.Option(0, help="total CPU threads, 0 = all cores"),
     engine: str = typer.Option("local", help="local (worker processes here) or ray (umereg[ray]; as umereg batch)"),
@@ -68,6 +70,12 @@ def bench_command(
         pairs = open_benchmark(dataset, benchmark, root, poses, lists, gt, only_existing=only_existing)
         if len(pairs) == 0:
             raise InputError(f"benchmark {benchmark!r} holds no pairs")
+        if rotation_deg is not None and not rotations:
+            raise InputError("--rotation-deg needs --rotations N")
+        if rotations:
+            from umereg.datasets.rotations import with_source_rotations
+
+            pairs = with_source_rotations(pairs, rotations, angle_deg=rotation_deg)
         overrides = _parse_sets(set_)
         if weights is not None:
             if not weights.is_file():

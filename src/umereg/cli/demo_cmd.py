@@ -20,6 +20,10 @@ def demo_command(
     out: Path = typer.Option(Path("demo_out"), help="folder for the aligned pair (PLY, PNG) and the run's config"),
 ) -> None:
     """Simulate a scan pair, register it, print the transform and its error against ground truth."""
+    from umereg.cli.startup import light_cached_loads, load_cython_blas_alone
+
+    load_cython_blas_alone()  # the start-up shortcuts of umereg register (umereg.cli.startup)
+    light_cached_loads()
     from umereg.demo import run_demo
 
     try:

@@ -46,9 +46,11 @@ def register_command(
     """Register SOURCE into TARGET and print T_target_source (maps source points into the target frame).
 
     Exit code 4: registered, but p_correct < --min-p (docs/confidence.md)."""
-    from umereg.cli.startup import load_cython_blas_alone
+    from umereg.cli.startup import light_cached_loads, load_cython_blas_alone
 
-    load_cython_blas_alone()  # before the first numba kernel: 0.13-0.3 s less start-up
+    # before the first numba kernel: 0.13-0.3 s and ~0.2 s less start-up (docs/timings.md)
+    load_cython_blas_alone()
+    light_cached_loads()
     from rich.console import Console
 
     import umereg
