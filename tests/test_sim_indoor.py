@@ -328,3 +328,34 @@ def test_benchmark_lists_load_like_3dmatch(tmp_path):
         assert len(pairs) == info["lists"][lst]["total"]
         lo, hi = info["lists"][lst]["overlap"]
         assert all(lo < p.metadata["overlap"] <= hi and Path(p.source.path).is_file() for p in pairs)
+
+
+def test_make_benchmark_indoor_builds_once_into_the_cache(tmp_path, monkeypatch):
+    """``umereg make-benchmark --dataset indoor``: the held-out lists into $UMEREG_CACHE,
+    built once and then reused (a stand-in builder: the real one takes minutes)."""
+    from typer.testing import CliRunner
+
+    from umereg.cli import app
+    from umereg.sim.indoor import lists
+
+    calls = []
+
+    def fake_build(root, *a, **k):
+        calls.append(Path(root))
+        info = {"scene_seeds": list(lists.HELD_OUT_SCENES), "lists": {"3DMatch": {"total": 5}, "3DLoMatch": {"total": 2}}}
+        Path(root).mkdir(parents=True, exist_ok=True)
+        (Path(root) / "lists.json").write_text(json.dumps(info))
+        return info
+
+    monkeypatch.setattr(lists, "build_indoor_lists", fake_build)
+    monkeypatch.setenv("UMEREG_CACHE", str(tmp_path / "cache"))
+    runner = CliRunner()
+    for rebuild in ([], [], ["--rebuild"]):
+        res = runner.invoke(app, ["make-benchmark", "--dataset", "indoor", *rebuild])
+        assert res.exit_code == 0, res.output
+        assert '"3DMatch": 5' in res.output and "--dataset 3dmatch" in res.output
+    assert calls == [tmp_path / "cache" / "indoor_lists_v1"] * 2  # first run and --rebuild
+    res = runner.invoke(app, ["make-benchmark", "--dataset", "indoor", "--root", str(tmp_path / "mine")])
+    assert res.exit_code == 0 and calls[-1] == tmp_path / "mine"
+    res = runner.invoke(app, ["make-benchmark", "--dataset", "cave"])
+    assert res.exit_code == 2 and "indoor" in res.output

@@ -118,8 +118,8 @@ def compare_command(
 
 @app.command("make-benchmark")
 def make_benchmark_command(
-    dataset: str = typer.Option(..., help="kitti | nuscenes (a KITTI-layout dataset with poses) | synthetic"),
-    root: Optional[Path] = typer.Option(None, help="dataset root (holds sequences/); synthetic: where to build"),
+    dataset: str = typer.Option(..., help="kitti | nuscenes (a KITTI-layout dataset with poses) | synthetic | indoor (the synthetic 3DMatch / 3DLoMatch-style lists)"),
+    root: Optional[Path] = typer.Option(None, help="dataset root (holds sequences/); synthetic, indoor: where to build"),
     out: Optional[Path] = typer.Option(None, help="output folder for the lists (default ROOT/benchmarks)"),
     kinds: str = typer.Option("kitti,rotkitti,lokitti", help="comma-separated: kitti, rotkitti, lokitti, consecutive"),
     sequences: Optional[str] = typer.Option(None, help="comma-separated sequences (default: all; KITTI test: 08,09,10)"),
@@ -147,8 +147,11 @@ def make_benchmark_command(
             Console().print_json(json.dumps({"root": str(path), "lists": man.get("lists"),
                                              "composition": man.get("composition")}))
             return
+        if dataset == "indoor":
+            _make_indoor_lists(root, rebuild, err)
+            return
         if dataset not in ("kitti", "nuscenes"):
-            raise InputError("--dataset must be kitti, nuscenes or synthetic")
+            raise InputError("--dataset must be kitti, nuscenes, synthetic or indoor")
         if root is None:
             raise InputError("--root is required")
         from umereg.benchmarks.builders import make_benchmarks
@@ -171,3 +174,24 @@ def make_benchmark_command(
         err.print(f"{kind}: {man['n_pairs']} pairs -> {p}", highlight=False)
         if "composition" in man:
             err.print(f"  composition: {json.dumps(man['composition'])}", highlight=False)
+
+
+def _make_indoor_lists(root: Optional[Path], rebuild: bool, err) -> None:
+    """The fixed synthetic 3DMatch / 3DLoMatch-style lists (umereg.sim.indoor.lists), built
+    once into ROOT (default $UMEREG_CACHE/indoor_lists_v1) and reused."""
+    from rich.console import Console
+
+    from umereg.benchmarks.synthetic import default_cache_dir
+    from umereg.sim.indoor.lists import build_indoor_lists
+
+    path = Path(root).expanduser() if root is not None else default_cache_dir("indoor_lists_v1")
+    manifest = path / "lists.json"
+    if manifest.is_file() and not rebuild:
+        err.print(f"indoor lists already built in {path} (--rebuild to build them again)", highlight=False)
+        info = json.loads(manifest.read_text())
+    else:
+        err.print(f"simulating the held-out rooms into {path} (about 2.5 min on two cores)", highlight=False)
+        info = build_indoor_lists(path)
+    Console().print_json(json.dumps({"root": str(path), "lists": {k: v.get("total") for k, v in info["lists"].items()}}))
+    err.print(f"run them: umereg bench --dataset 3dmatch --root {path} --benchmark 3DMatch|3DLoMatch --out RUN",
+              highlight=False)

@@ -1,5 +1,6 @@
 """Fixed synthetic 3DMatch-style and 3DLoMatch-style benchmark lists (held-out rooms).
 
+    umereg make-benchmark --dataset indoor [--root ROOT]
     python -m umereg.sim.indoor.lists ROOT [--scenes 1000,1001,1002,1003] [--fragments 12]
 
 writes, for each scene seed ``s`` (held-out: training scenes use seeds below 1000)::
