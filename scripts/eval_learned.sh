@@ -1,7 +1,7 @@
 #!/bin/bash
 # Evaluate one learned-coloring checkpoint on every set the model card reports (docs/model_card.md):
 #   scripts/eval_learned.sh WEIGHTS NAME      e.g. runs/train_outdoor/weights_last.pt step5000
-# Writes runs/eval_NAME/{heldout_sim.json, kitti21x6/, bench_*/, time_stages.json}.
+# Writes runs/eval_NAME/{heldout_sim.json, kitti21x6/, bench_*/, speed/}.
 # About 45 min on 2 free cores; each part resumes or is cheap to rerun.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,6 +19,6 @@ for spec in "kitti 14" "rotkitti 12" "lokitti 12"; do
     --weights "$W" --threads 2 --quiet --out "$OUT/bench_$1"
 done
 echo "=== per-stage timings $(date +%T)"
-.venv/bin/python scripts/time_stages.py --runs 3 --set coloring.kind=learned coloring.weights="$W" \
-  --json "$OUT/time_stages.json"
+.venv/bin/umereg bench-speed --methods umereg --runs 3 --coloring learned --set "umereg:coloring.weights=\"$W\"" \
+  --out "$OUT/speed"
 echo "=== done $(date +%T)"
