@@ -574,3 +574,14 @@ def test_runner_on_ray_matches_local(tmp_path: Path):
         return sorted(({k: v for k, v in r.items() if k != "time_s"} for r in rows), key=lambda r: r["id"])
 
     assert strip(load_results(tmp_path / "local")) == strip(load_results(tmp_path / "ray"))
+
+
+def test_feature_match_recall_counts_pairs_above_five_percent():
+    from umereg.benchmarks.summary import summarize
+
+    recs = [{"index": k, "rre_deg": 0.0, "rte_m": 0.0, "rmse_m": 0.0, "inlier_ratio": ir, "metadata": {}}
+            for k, ir in enumerate([0.01, 0.2, 0.06, None])]
+    s = summarize(recs, "3dmatch")
+    assert s["feature_match_recall"] == pytest.approx(2 / 3)  # of the pairs that report matches
+    assert s["inlier_ratio"] == pytest.approx(0.09)
+    assert "feature_match_recall" not in summarize(recs, "kitti")  # a 3DMatch metric

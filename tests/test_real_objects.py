@@ -62,3 +62,25 @@ def test_real_3dmatch_pairs_register_as_given_and_under_random_rotations(shared_
     p = (src @ R[:3, :3].T)[:: max(1, len(src) // 5000)]
     rmse = rmse_under(res.T_target_source, p, transform_points(T @ np.linalg.inv(R), p))
     assert rmse < 0.2, rmse
+
+
+def test_indoor_benchmark_reports_inlier_ratio_and_feature_match_recall(shared_data, tmp_path):
+    """``umereg bench`` on the real 3DMatch pairs with the indoor preset: the umereg method
+    reports its d_pF matches, so each pair gets an inlier ratio (matches within 10 cm under
+    the ground truth) and the run a feature-match recall (pairs with IR > 5 %)."""
+    from umereg.benchmarks.runner import load_results, open_benchmark, run_benchmark
+
+    root, _ = _3dmatch_pairs(shared_data)
+    pairs = open_benchmark("3dmatch", str(root / "pairs.txt"), root).head(1)
+    s = run_benchmark(pairs, "umereg", tmp_path / "run", {"preset": "indoor", "coloring": "geometric"},
+                      dataset_kind="3dmatch", progress=False, plots=False)
+    rec = load_results(tmp_path / "run")[0]
+    assert rec["n_correspondences"] == rec["extras"]["n_hypotheses"]  # one match per hypothesis
+    # some matches are right (the geometric coloring: ~3 % of them on pair 5 -> 0); one right match suffices
+    assert 0.0 < rec["inlier_ratio"] <= 1.0 and rec["rmse_m"] < 0.2
+    assert s["inlier_ratio"] == rec["inlier_ratio"] and s["rr_rmse"] == 1.0
+    assert s["feature_match_recall"] == float(rec["inlier_ratio"] > 0.05)
+    off = run_benchmark(pairs, "umereg", tmp_path / "off", {"preset": "indoor", "coloring": "geometric",
+                                                              "overrides": {"inlier_ratio": False}},
+                        dataset_kind="3dmatch", progress=False, plots=False)
+    assert "inlier_ratio" not in off and "feature_match_recall" not in off

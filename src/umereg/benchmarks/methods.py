@@ -94,10 +94,14 @@ def _umereg_resolve(options: dict[str, Any]) -> dict[str, Any]:
     if "seed" in options and options["seed"] is not None:
         over["seed"] = int(options["seed"])
     over.pop("n_threads", None)
+    want_ir = over.pop("inlier_ratio", None)  # report the descriptor matches; default: indoor only
     cfg = cfg.with_overrides(**over)
     data = cfg.model_dump(mode="json")
     data["n_threads"] = 0  # set per worker at run time; not part of the run's identity
-    return {"config": data}
+    out: dict[str, Any] = {"config": data}
+    if bool(cfg.preset == "indoor" if want_ir is None else want_ir):
+        out["inlier_ratio"] = True
+    return out
 
 
 _PIPELINES: dict[str, Any] = {}
@@ -117,7 +121,8 @@ def _umereg(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> 
             warnings.simplefilter("ignore")
             _PIPELINES.clear()
             _PIPELINES[key] = Pipeline(cfg)
-    res = _PIPELINES[key].register(source, target)
+    want_corr = bool(options.get("inlier_ratio"))
+    res = _PIPELINES[key].register(source, target, diagnostics=want_corr)
     info = json.loads(json.dumps(res.info, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     extras = {
         "T_coarse": np.asarray(res.T_target_source_coarse),
@@ -128,6 +133,11 @@ def _umereg(source: np.ndarray, target: np.ndarray, options: dict[str, Any]) -> 
         "timings": {k: float(v) for k, v in res.timings.items()},
         "info": info,
     }
+    if want_corr:  # the answering pass's d_pF matches, keypoints back in the input frames
+        d = res.diagnostics
+        src, tgt = d["source"], d["target"]
+        extras["correspondences"] = (src.keypoints[d["match_source"]] + src.origin,
+                                     tgt.keypoints[d["match_target"]] + tgt.origin)
     return np.asarray(res.T_target_source, dtype=np.float64), extras
 
 

@@ -16,7 +16,8 @@
   ``by_overlap_wide`` ([0,0.3), [0.3,0.5), [0.5,1]) repeat it in the hard-pairs issue's
   wider bins (overlap ones only when the pairs' metadata has ``overlap``);
 * for 3DMatch: ``inlier_ratio`` (putative correspondences within 10 cm under GT, mean
-  over pairs) and ``rr_rmse`` (share with RMSE < 0.2 m under GT, RMSE over the source
+  over pairs), ``feature_match_recall`` (share of those pairs with an inlier ratio above
+  5 %) and ``rr_rmse`` (share with RMSE < 0.2 m under GT, RMSE over the source
   points).
 """
 
@@ -34,6 +35,7 @@ OVERLAP_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.0))
 DISTANCE_BINS_WIDE = ((0, 10), (10, 20), (20, 30), (30, 50), (50, float("inf")))
 OVERLAP_BINS_WIDE = ((0.0, 0.3), (0.3, 0.5), (0.5, 1.0))
 RMSE_THRESHOLD_3DMATCH = 0.2
+FMR_INLIER_RATIO = 0.05  # feature-match recall: share of pairs with an inlier ratio above this
 
 
 def _f(x: Any) -> float:
@@ -97,6 +99,9 @@ def _block(recs: Sequence[dict[str, Any]], dataset_kind: str | None = None) -> d
     irs = np.array([_f(r.get("inlier_ratio")) for r in recs])
     if np.isfinite(irs).any():
         out["inlier_ratio"] = mean(irs)
+        if dataset_kind == "3dmatch":  # FMR: pairs whose matches are > 5 % inliers (tau2; tau1 = 10 cm)
+            has = np.isfinite(irs)
+            out["feature_match_recall"] = float(np.mean(irs[has] > FMR_INLIER_RATIO))
     if dataset_kind == "3dmatch":
         rmse = np.array([_f(r.get("rmse_m")) for r in recs])
         out["rr_rmse"] = float(np.mean((rmse < RMSE_THRESHOLD_3DMATCH) & ~failed)) if n else float("nan")
@@ -178,6 +183,7 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
     ("mrte_recalled", "mRTE m (recalled)", "f3"),
     ("mean_cre", "mean CRE m", "f3"),
     ("inlier_ratio", "inlier ratio %", "pct"),
+    ("feature_match_recall", "feature-match recall (IR > 5 %) %", "pct"),
     ("rr_rmse", "RR (RMSE < 0.2 m) %", "pct"),
     ("median_time_s", "median time s / pair", "f2"),
 )
