@@ -22,7 +22,7 @@ import numpy as np
 
 from umereg.datasets.base import Cloud, Pair, PairList, PointsFile, _load
 from umereg.errors import InputError
-from umereg.geometry import random_rotation, rotation_angle_deg, transform_points
+from umereg.geometry import make_T, random_rotation, rotation_angle_deg, transform_points
 
 
 @dataclass(frozen=True)
@@ -33,14 +33,11 @@ class RotatedCloud:
     Q: tuple[tuple[float, ...], ...]
 
     def __call__(self) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, :3] = np.asarray(self.Q, dtype=np.float64)
-        return transform_points(T, _load(self.cloud))
+        return transform_points(make_T(np.asarray(self.Q), np.zeros(3)), _load(self.cloud))
 
 
 def _turned(cloud: Cloud, Q: np.ndarray) -> Cloud:
-    T_q = np.eye(4)
-    T_q[:3, :3] = Q
+    T_q = make_T(Q, np.zeros(3))
     if isinstance(cloud, PointsFile):  # compose into the file's own transform: stays one lazy read
         T_file = np.eye(4) if cloud.transform is None else np.asarray(cloud.transform, dtype=np.float64)
         return PointsFile.of(cloud.path, T_q @ T_file)
@@ -74,8 +71,7 @@ def with_source_rotations(pairs: PairList, n: int, seed: int = 0, angle_deg: flo
                         {**base, "rotation_trial": 0, "source_rotation_deg": 0.0}))
         for k in range(1, n + 1):
             Q = trial_rotation(pair.id, k, seed, angle_deg)
-            T = pair.T_target_source.copy()
-            T[:3, :3] = T[:3, :3] @ Q.T
+            T = pair.T_target_source @ make_T(Q.T, np.zeros(3))  # same translation, rotation R Q^T
             md = {key: v for key, v in base.items() if key != "rotation_deg"}  # recomputed from T
             md.update(id=f"{pair.id}/rot{k}", rotation_trial=k, source_rotation_deg=float(rotation_angle_deg(Q)))
             out.append(Pair(_turned(pair.source, Q), pair.target, T, md))
