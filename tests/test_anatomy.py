@@ -43,3 +43,31 @@ def test_compare_refuses_a_folder_that_is_not_a_finished_run(tmp_path, capsys):
         main(["--compare", str(tmp_path / "nothing"), str(tmp_path)])
     assert e.value.code == 2
     assert "folders with rows.jsonl" in capsys.readouterr().err
+
+
+def test_indoor_criteria_scale_with_the_voxel_and_judge_by_rmse():
+    from umereg.benchmarks.anatomy import CORRECT, OVERLAP_RADIUS, Criteria
+    from umereg.geometry import make_T
+
+    out, ind = Criteria.for_preset("outdoor"), Criteria.for_preset("indoor")
+    assert out.rmse_max is None and out.correct == CORRECT
+    assert ind.correct == pytest.approx((CORRECT[0], CORRECT[1] / 12)) and ind.rmse_max == pytest.approx(0.2)
+    assert ind.overlap_radius == pytest.approx(OVERLAP_RADIUS / 12)
+    assert all(b == pytest.approx(n[1] / 12) for (a, b), n in zip(ind.near, NEAR))
+    pts = np.random.default_rng(0).uniform(-1, 1, (500, 3))
+    T_gt = np.eye(4)
+    shift = lambda d: make_T(np.eye(3), np.array([d, 0.0, 0.0]))  # noqa: E731
+    # indoor: right below an RMSE of 0.2 m, wrong above; outdoor: 0.5 m is within normal precision
+    assert ind.registered(shift(0.19), T_gt, pts) and not ind.registered(shift(0.21), T_gt, pts)
+    assert out.registered(shift(0.5), T_gt, pts) and not out.registered(shift(0.7), T_gt, pts)
+
+
+def test_indoor_lists_must_exist_and_not_mix_with_outdoor(tmp_path, capsys):
+    from umereg.benchmarks.anatomy import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--lists", "indoor:3DMatch", "kitti", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2 and "separately" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--lists", "indoor:3DMatch", "--indoor-root", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert "make-benchmark --dataset indoor" in str(e.value.code)

@@ -269,6 +269,21 @@ def test_runner_resume_and_config_guard(tmp_path: Path):
     del METHODS["test-centroid"]
 
 
+def test_a_second_run_into_a_busy_folder_is_refused_and_duplicates_count_once(tmp_path: Path):
+    from umereg.benchmarks.runner import _lock_run, load_run
+
+    out = tmp_path / "run"
+    out.mkdir()
+    held = _lock_run(out)  # another run holds the folder
+    with pytest.raises(InputError, match="another benchmark run is writing"):
+        run_benchmark(_toy_pairs(2), "identity", out, progress=False, plots=False)
+    held.close()
+    run_benchmark(_toy_pairs(2), "identity", out, progress=False, plots=False)  # free again
+    lines = (out / "results.jsonl").read_text().splitlines()
+    (out / "results.jsonl").write_text("\n".join(lines + lines) + "\n")  # as two unlocked runs left it
+    assert len(load_results(out)) == 2 and load_run(out)[1]["n_pairs"] == 2
+
+
 def test_runner_parallel_workers(tmp_path: Path):
     # the local engine of umereg batch: two spawned worker processes, one pair per task
     s = run_benchmark(_toy_pairs(4), "identity", tmp_path / "par", workers=2, threads=2, progress=False, plots=False)

@@ -128,12 +128,57 @@ def test_the_config_section_scales_with_the_preset_and_is_validated():
 
     out, ind = preset("outdoor"), preset("indoor")
     assert out.verification.enabled and out.sensor_frame
-    assert not ind.sensor_frame  # so the indoor preset never verifies
+    assert not ind.sensor_frame and ind.verification.without_sensors  # indoor: re-ranking without free space
     assert ind.verification.voxel_size == pytest.approx(1.2 * 0.025 / 0.3)
     assert ind.verification.correspondences == pytest.approx(tuple(d * 0.025 / 0.3 for d in (3.0, 1.5)))
     for bad in ({"verification.max_violation": 1.5}, {"verification.top_k": 0}, {"verification.correspondences": ()}):
         with pytest.raises(InputError, match="verification"):
             out.with_overrides(**bad)
+
+
+def test_without_sensors_every_candidate_is_refined_and_the_best_scored_wins(scans):
+    """No sensor positions (fused fragments): no free-space or tilt test, the answer too is
+    refined and scored, and answer_first does not apply - a flip can win if it scores best."""
+    source, target, T = scans
+    answer = make_T(rotation_z(2.0), [0.5, 0.0, 0.0]) @ T
+    other = make_T(rotation_z(-2.0), [0.0, 0.5, 0.0]) @ T
+    wrong = make_T(rotation_z(180.0), np.zeros(3)) @ T
+    for prefer, winner in ((other, 1), (answer, 0), (wrong, 2)):
+        scorer = FixedScorer(prefer=prefer[:3, 3])
+        v = verify(np.stack([answer, other, wrong]), source, target, scorer, None, None, D, CFG)
+        assert v.passed.all() and np.isfinite(v.exact).all() and scorer.calls == [3]
+        assert np.isnan(v.violation).all() and np.isnan(v.tilt_deg).all()
+        assert v.best == int(np.argmax(v.exact))
+        if winner < 2:  # the two near starts converge to the truth
+            rre, rte = registration_errors(v.T_target_source[winner], T)
+            assert rre < 1.5 and rte < 0.6
+    with pytest.raises(ValueError, match="both sensor positions or neither"):
+        verify(np.stack([answer]), source, target, scorer, np.zeros(3), None, D, CFG)
+
+
+class CloseScorer(FixedScorer):
+    """Positive scores, highest at the preferred translation and falling slowly from it (as
+    PC-FCHT scores of a right and a wrong answer can be close)."""
+
+    def score(self, R, t, n_points=None):
+        return 1.0 / (1.0 - 0.01 * super().score(R, t, n_points))
+
+
+def test_without_sensors_the_interior_test_outweighs_a_slightly_better_score(scans):
+    """The scan turned 180 deg scores a little better than the right answer, but lays the
+    street across the other scan's interior: weighed by the interior shares, the right one
+    wins; without the interior test the score alone decides."""
+    source, target, T = scans
+    right = make_T(rotation_z(2.0), [0.5, 0.0, 0.0]) @ T
+    turned = make_T(rotation_z(180.0), np.zeros(3)) @ T
+    moved = wide_icp(source, target, turned, CFG.voxel_size, CFG.correspondences, CFG.max_iterations)
+    prefer = moved[:3, 3] + np.array([0.0, 0.0, 0.5])  # near where the turned one ends: it scores better
+    cands = np.stack([right, turned])
+    off = verify(cands, source, target, CloseScorer(prefer), None, None, D, CFG.model_copy(update={"interior": False}))
+    on = verify(cands, source, target, CloseScorer(prefer), None, None, D, CFG)
+    assert off.best == 1 and off.exact[1] > off.exact[0] and off.interior[1, 0] != off.interior[1, 0]  # NaN: off
+    assert on.best == 0, on.interior
+    assert on.interior[1].max() > on.interior[0].max() + 0.05
 
 
 @pytest.fixture(scope="module")

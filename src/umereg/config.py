@@ -10,10 +10,12 @@ is in metres. Presets:
   3DMatch voxel; every other length is the outdoor one scaled by rho / 0.3 m (= 1/12), so
   the neighbourhood holds the same number of voxels across (R 0.42 m, sigma 0.125 m).
   Fragments hold fewer voxels, so 5000 keypoints, and 5000 hypotheses as the reference
-  uses for low-overlap sets.
+  uses for low-overlap sets. Refinement by GICP, and unsure answers re-ranked after a wide
+  ICP without the free-space test (``verification.without_sensors``): fused fragments have
+  no single sensor.
 * ``object`` — scanned objects 0.1-0.5 m across (the Stanford bunny is 0.15 m). rho 3 mm
   gives ~50 voxels across a 15 cm object; lengths scaled by rho / 0.3 m as above
-  (R 5 cm); 3000 keypoints and hypotheses.
+  (R 5 cm); 3000 keypoints and hypotheses; refinement by GICP.
 
 Overrides: ``RegistrationConfig.with_overrides(n_keypoints=5000, **{"selection.sigma": 1.0})``
 takes a field name that is unique across stages, or ``stage.field`` / ``stage__field``.
@@ -153,7 +155,10 @@ class SelectionConfig(_Section):
 
 
 class RefinementConfig(_Section):
-    method: Literal["icp", "none"] = "icp"
+    method: Literal["icp", "gicp", "none"] = Field(
+        "icp", description="icp: point-to-point (the reference); gicp: generalized ICP (plane-to-plane, "
+                           "covariances from covariance_neighbors neighbours); none: the coarse answer")
+    covariance_neighbors: int = Field(20, ge=5, description="gicp: neighbours of each point's covariance")
     max_correspondence: float = Field(0.2, gt=0, description="ICP max correspondence distance (m), final stage")
     coarse_correspondences: tuple[float, ...] = Field(
         (1.5, 0.6),
@@ -176,9 +181,25 @@ class VerificationConfig(_Section):
     is refined with a cheap wide ICP and tested for free-space violations; when it fails
     (or always, without ``answer_first``), the ``top_k`` best hypotheses of each pass by
     coarse score get the same, those that pass are scored exactly, and the best-scored one
-    becomes the answer (docs/failures.md)."""
+    becomes the answer (docs/failures.md).
 
-    enabled: bool = Field(True, description="verify unsure answers (acts only when sensor_frame is true)")
+    With ``without_sensors`` the same runs for clouds that are not sensor-frame scans (fused
+    fragments, maps, objects): there is no free space or up axis to test, so every candidate
+    (the answer among them) gets the wide ICP and its exact score, and the best-scored one
+    becomes the answer (the ``indoor`` preset; docs/simulator_indoor.md)."""
+
+    enabled: bool = Field(True, description="verify unsure answers (acts only when sensor_frame is true, or "
+                                            "without_sensors)")
+    without_sensors: bool = Field(
+        False, description="also when sensor_frame is false: refine every candidate with the wide ICP and keep "
+                           "the best exact score (no free-space or tilt test)")
+    interior: bool = Field(
+        True, description="without sensors: weigh each candidate's exact score by 1 - u, u the larger share of "
+                          "points it puts inside the other cloud's convex hull but farther than interior_distance "
+                          "from it (umereg.interior)")
+    interior_voxel: float = Field(0.6, gt=0, description="the interior test's clouds are voxelised at this (m)")
+    interior_distance: float = Field(0.9, gt=0, description="a point farther than this from the other cloud is "
+                                                            "unexplained (m)")
     top_k: int = Field(10, ge=1, description="hypotheses per pass, best by coarse score, that become candidates")
     voxel_size: float = Field(1.2, gt=0, description="the candidates' ICP moves the source voxelised at this (m)")
     correspondences: tuple[float, ...] = Field(
@@ -269,6 +290,8 @@ def _scaled(rho: float, **counts: Any) -> RegistrationConfig:
             "refinement.voxel_size": rho,
             "verification.voxel_size": base.verification.voxel_size * s,
             "verification.correspondences": tuple(d * s for d in base.verification.correspondences),
+            "verification.interior_voxel": base.verification.interior_voxel * s,
+            "verification.interior_distance": base.verification.interior_distance * s,
             "coloring.geometric_scales": tuple(r * s for r in base.coloring.geometric_scales),
             **counts,
         }
@@ -289,11 +312,17 @@ def preset(name: str) -> RegistrationConfig:
     if name == "indoor":
         return _scaled(
             0.025, preset="indoor", n_keypoints=5000, n_hypotheses=5000, min_points=50, sensor_frame=False,
-            **{"keypoints.first_pass": 0},  # one pass: the two-pass defaults were measured outdoors only
+            **{"keypoints.first_pass": 0,  # one pass: the two-pass defaults were measured outdoors only
+               # fused fragments: GICP holds walls and floors that point-to-point ICP slides along, and
+               # unsure answers are re-ranked after a wide ICP without the free-space test
+               # (docs/simulator_indoor.md, "Refinement and re-ranking")
+               "refinement.method": "gicp", "verification.without_sensors": True},
         )
     if name == "object":
         return _scaled(
             0.003, preset="object", n_keypoints=3000, n_hypotheses=3000, min_points=50, sensor_frame=False,
-            **{"keypoints.first_pass": 0},
+            # GICP: on the real bunny pair (as given + 10 turns) 0.08 deg median error against the list's
+            # ground truth instead of point-to-point ICP's 0.72 (docs/simulator_indoor.md)
+            **{"keypoints.first_pass": 0, "refinement.method": "gicp"},
         )
     raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

@@ -15,8 +15,9 @@ first, all of them only when the first pass's best hypotheses disagree, and more
 over those keypoints when the second pass's disagree too. When the first pass was unsure
 and the clouds are sensor-frame scans (``config.sensor_frame``), ``umereg.verification``
 re-checks the answer against the best hypotheses of every pass (cheap wide ICP, free-space
-test, exact score) and may replace it. The result's ``p_correct`` / ``verdict`` come from
-``umereg.trust`` on the signals of the chosen answer.
+test, exact score) and may replace it; with ``verification.without_sensors`` (the indoor
+preset's fused fragments) the same runs without the free-space test. The result's
+``p_correct`` / ``verdict`` come from ``umereg.trust`` on the signals of the chosen answer.
 
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean
 of its SEM points; every later stage works in those local frames, and the final transform
@@ -480,7 +481,7 @@ class Registrar:
             answer = _answer_index(passes)
             p = passes[answer]
             T_coarse, T_start, ranking = p["T_local_coarse"], p["T_local_coarse"], None
-            if cfg.sensor_frame and cfg.verification.enabled and (
+            if cfg.verification.enabled and (cfg.sensor_frame or cfg.verification.without_sensors) and (
                     len(passes) > 1 or passes[-1]["chosen"].confidence < cfg.selection.accept_confidence):
                 with timer.stage("verification"):
                     answer, T_coarse, T_start, ranking, info["verification"] = _verify(
@@ -608,8 +609,9 @@ def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: 
             seen.add(key)
             cands.append((q, j))
     T0 = np.stack([make_T(passes[q]["R"][j], passes[q]["t"][j]) for q, j in cands])
-    v = verify(T0, src.icp, tgt.icp, passes[-1]["scorer"], -src.origin, -tgt.origin,
-               cfg.refinement.max_correspondence, vcfg, n_threads)
+    sensors = (-src.origin, -tgt.origin) if cfg.sensor_frame else (None, None)  # else: without_sensors
+    v = verify(T0, src.icp, tgt.icp, passes[-1]["scorer"], *sensors, cfg.refinement.max_correspondence, vcfg,
+               n_threads)
     q, j = cands[max(v.best, 0)]
     Tv = v.T_target_source
     tested = np.isfinite(Tv[:, 0, 0])  # (the answer first: the others only when it failed)
@@ -622,10 +624,12 @@ def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: 
     info = {"candidates": len(cands), "refined": int(tested.sum()), "passed": int(v.passed.sum()),
             "replaced": v.best > 0,
             "changed": bool(v.best > 0 and other[0]),
-            "answer_violation": [float(v.violation[0]), float(v.violation_reverse[0])],
+            "answer_violation": [float(v.violation[0]), float(v.violation_reverse[0])] if cfg.sensor_frame else None,
+            "answer_interior": _shares(v.interior, 0),
             "chosen": None if v.best < 0 else {"pass": q + 1, "coarse_rank": int(np.sum(
                 passes[q]["chosen"].coarse > passes[q]["chosen"].coarse[j])), "exact": float(v.exact[v.best]),
-                "violation": [float(v.violation[v.best]), float(v.violation_reverse[v.best])]}}
+                "violation": [float(v.violation[v.best]), float(v.violation_reverse[v.best])] if cfg.sensor_frame
+                else None, "interior": _shares(v.interior, v.best)}}
     if v.best <= 0:  # the answer stands (it won, or nothing passed): refined from its own hypothesis
         return answer, T0[0], T0[0], None, info
     # a replaced answer: its evidence against the candidates that disagree with it, after their ICP
@@ -636,6 +640,13 @@ def _verify(passes: list[dict[str, Any]], answer: int, src: PreparedCloud, tgt: 
                "agreement": float(agreement(pq["R"], pq["t"], j, pq["chosen"].refined[:10], sel.agree_rre_deg,
                                             sel.agree_rte_m))}
     return q, T0[v.best], Tv[v.best], ranking, info
+
+
+def _shares(interior: np.ndarray | None, c: int) -> list[float] | None:
+    """Candidate ``c``'s interior shares (``umereg.interior``) for the info, None when not measured."""
+    if interior is None or not np.all(np.isfinite(interior[c])):
+        return None
+    return [float(x) for x in interior[c]]
 
 
 def _signals(p: dict[str, Any], coarse: np.ndarray, T_local: np.ndarray, src: PreparedCloud, tgt: PreparedCloud,

@@ -15,6 +15,7 @@ from a worse basin (1.6 deg instead of 0.6 deg), so the default is 1 (off).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,8 @@ class IcpCloud:
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
     _coarser: dict = field(default_factory=dict, repr=False)  # voxel size -> small_gicp.PointCloud
+    _covariances: dict = field(default_factory=dict, repr=False)  # (voxel size, k) -> the cloud with covariances
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def coarser(self, voxel_size: float) -> small_gicp.PointCloud:
         """The points voxelised again at ``voxel_size`` (a source for the wide stages), cached;
@@ -44,6 +47,21 @@ class IcpCloud:
             c = self._coarser[voxel_size] = small_gicp.PointCloud(np.ascontiguousarray(pts, dtype=np.float64))
         return c
 
+    def with_covariances(self, voxel_size: float, num_neighbors: int, n_threads: int = 1) -> small_gicp.PointCloud:
+        """The cloud (``voxel_size`` <= 0) or its coarser copy with per-point covariances for
+        GICP, from each point's ``num_neighbors`` nearest neighbours in that cloud; estimated
+        once and cached (a separate small_gicp cloud: the plain one stays as it is)."""
+        key = (float(max(voxel_size, 0.0)), int(num_neighbors))
+        with self._lock:  # batch workers may share a cloud: estimate once
+            c = self._covariances.get(key)
+            if c is None:
+                pts = voxel_downsample(self.points, voxel_size)[0] if voxel_size > 0 else self.points
+                c = small_gicp.PointCloud(np.ascontiguousarray(pts, dtype=np.float64))
+                small_gicp.estimate_covariances(c, small_gicp.KdTree(c, num_threads=max(1, n_threads)),
+                                                num_neighbors=int(num_neighbors), num_threads=max(1, n_threads))
+                self._covariances[key] = c
+        return c
+
     # small_gicp's objects cannot be pickled: send the points, re-index them on arrival
     def __getstate__(self) -> dict:
         return {"points": self.points}
@@ -53,6 +71,8 @@ class IcpCloud:
         self.cloud = small_gicp.PointCloud(self.points)
         self.tree = small_gicp.KdTree(self.cloud, num_threads=1)
         self._coarser = {}
+        self._covariances = {}
+        self._lock = threading.Lock()
 
 
 def prepare_icp(points: np.ndarray, voxel_size: float, n_threads: int = 1) -> IcpCloud:
@@ -77,14 +97,20 @@ def refine_prepared(
     T = T0.copy()
     stages = [d for d in config.coarse_correspondences if d > config.max_correspondence]
     coarse_voxel = config.voxel_size * config.coarse_voxel_factor if config.coarse_voxel_factor > 1.0 else 0.0
+    gicp = config.method == "gicp"
+    fixed = target.with_covariances(0.0, config.covariance_neighbors, n_threads) if gicp else target.cloud
     for i, distance in enumerate([*stages, config.max_correspondence]):
-        moving = source.coarser(coarse_voxel) if i < len(stages) else source.cloud
+        voxel = coarse_voxel if i < len(stages) else 0.0
+        if gicp:
+            moving = source.with_covariances(voxel, config.covariance_neighbors, n_threads)
+        else:
+            moving = source.coarser(voxel)
         result = small_gicp.align(
-            target.cloud,
+            fixed,
             moving,
             target.tree,
             T,
-            registration_type="ICP",
+            registration_type="GICP" if gicp else "ICP",
             max_correspondence_distance=distance,
             max_iterations=config.max_iterations,
             num_threads=max(1, n_threads),

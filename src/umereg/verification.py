@@ -21,7 +21,12 @@ answer that passed was ever improved on (docs/failures.md), and a pair whose ans
 then costs one wide ICP. The pipeline refines the result as any
 answer.
 
-Only for single-viewpoint scans in their sensors' frames (``RegistrationConfig.sensor_frame``).
+The free-space and tilt tests need single-viewpoint scans in their sensors' frames
+(``RegistrationConfig.sensor_frame``). Without sensors (``source_sensor=None``: fused depth
+fragments, maps, objects) steps 1 and 3 run for every candidate, the answer among them, and
+the best exact score wins (``VerificationConfig.without_sensors``) - weighed, with
+``VerificationConfig.interior``, by ``1 - u``, ``u`` the larger of the two shares of
+``umereg.interior`` (points put inside the other cloud's hull but on nothing).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import numpy as np
 
 from umereg.config import VerificationConfig
 from umereg.freespace import DEFAULT, FreeSpaceConfig, range_image, tilt_deg, violations
+from umereg.interior import interior_shares, prepare_interior
 from umereg.refinement import IcpCloud, wide_icp
 
 __all__ = ["VerificationResult", "verify"]
@@ -48,23 +54,43 @@ class VerificationResult:
     tilt_deg: np.ndarray  # (C,) angle between the two up axes
     passed: np.ndarray  # (C,) bool: within max_violation both ways and max_tilt_deg
     best: int  # the best-scored candidate that passed (0 when answer_first and the answer passed); -1: none did
+    interior: np.ndarray | None = None  # (C, 2) without sensors: umereg.interior's shares both ways (NaN: not
+    #                                     measured); None with sensors
 
 
-def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer, source_sensor: np.ndarray,
-           target_sensor: np.ndarray, d: float, config: VerificationConfig, n_threads: int = 1,
+def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer, source_sensor: np.ndarray | None,
+           target_sensor: np.ndarray | None, d: float, config: VerificationConfig, n_threads: int = 1,
            freespace: FreeSpaceConfig = DEFAULT) -> VerificationResult:
     """Verify candidate transforms ``T_candidates`` (C, 4, 4) of ``source`` into ``target``.
 
     ``scorer``: the pass's :class:`umereg.selection.FeatureCorrelationScorer` (same local
     frames as the ICP clouds); ``*_sensor``: each sensor's position in its cloud's frame;
     ``d``: the ICP distance, the free-space margins' length unit. A violation that cannot
-    be measured (no tested point seen by the other sensor) counts as failed."""
+    be measured (no tested point seen by the other sensor) counts as failed. Both sensors
+    None: no test (violations and tilts stay NaN), every candidate is refined and scored."""
     T0 = np.asarray(T_candidates, dtype=np.float64)
     if T0.ndim != 3 or T0.shape[1:] != (4, 4) or len(T0) == 0:
         raise ValueError(f"T_candidates must be (C, 4, 4) with C >= 1, got shape {T0.shape}")
     n = len(T0)
     T = np.full((n, 4, 4), np.nan)
     viol, viol_rev, tilt = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    if (source_sensor is None) != (target_sensor is None):
+        raise ValueError("give both sensor positions or neither")
+    if source_sensor is None:  # no sensors: refine and score every candidate, weigh by the interior test
+        for c in range(n):
+            T[c] = wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
+                            config.max_iterations, n_threads)
+        exact, passed, best = _score(T, np.all(np.isfinite(T.reshape(n, -1)), axis=1), scorer)
+        shares = np.full((n, 2), np.nan)
+        if config.interior and passed.sum() > 1:
+            cloud_s = prepare_interior(source.points, config.interior_voxel)
+            cloud_t = prepare_interior(target.points, config.interior_voxel)
+            for c in np.flatnonzero(passed):
+                shares[c] = interior_shares(cloud_s, cloud_t, T[c], config.interior_distance)
+            u = shares[passed].max(axis=1)
+            weighed = exact[passed] - np.abs(exact[passed]) * u  # exact x (1 - u) for positive scores
+            best = int(np.flatnonzero(passed)[np.argmax(weighed)])
+        return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best, shares)
     image_target = range_image(target.points, target_sensor, d, freespace)
     image_source = range_image(source.points, source_sensor, d, freespace)
 
@@ -79,14 +105,21 @@ def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer,
                         and tilt[c] <= config.max_tilt_deg)
 
     passed = np.zeros(n, bool)
-    exact = np.full(n, np.nan)  # only the candidates that passed are scored (the costly part)
     if config.answer_first and test(0):  # the answer passes: it stands (unscored), nothing else is refined
         passed[0] = True
-        return VerificationResult(T, exact, viol, viol_rev, tilt, passed, 0)
+        return VerificationResult(T, np.full(n, np.nan), viol, viol_rev, tilt, passed, 0)
     for c in range(1 if config.answer_first else 0, n):
         passed[c] = test(c)
+    exact, passed, best = _score(T, passed, scorer)
+    return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best)
+
+
+def _score(T: np.ndarray, passed: np.ndarray, scorer) -> tuple[np.ndarray, np.ndarray, int]:
+    """Exact scores of the candidates that passed (the costly part: only those), the ones
+    still standing (a finite score) and the best of them (-1: none)."""
+    exact = np.full(len(T), np.nan)
     if passed.any():
         exact[passed] = scorer.score(T[passed, :3, :3], T[passed, :3, 3], scorer.config.fine_points)
-    passed &= np.isfinite(exact)
+    passed = passed & np.isfinite(exact)
     best = int(np.flatnonzero(passed)[np.argmax(exact[passed])]) if passed.any() else -1
-    return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best)
+    return exact, passed, best

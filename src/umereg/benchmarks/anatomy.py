@@ -1,6 +1,13 @@
 """Failure anatomy: why a pair fails, stage by stage (issue: hard pairs).
 
     python -m umereg.benchmarks.anatomy --lists kitti rotkitti lokitti --out runs/anatomy [--every 1]
+    python -m umereg.benchmarks.anatomy --lists indoor:3DMatch indoor:3DLoMatch --out runs/anatomy_indoor \
+        [--indoor-root runs/indoor_lists] [--coloring learned --weights W]
+
+The indoor lists are the held-out synthetic 3DMatch / 3DLoMatch-style ones of
+``umereg make-benchmark --dataset indoor``; with them the ``indoor`` preset runs, every length
+below is scaled by its voxel (2.5 cm / 0.3 m = 1/12) and a pair is right at RMSE < 0.2 m
+(3DMatch's criterion) instead of the outdoor "normal" precision (1.5 deg, 0.6 m).
 
 For every pair of the synthetic lists (held-out worlds) it registers with diagnostics and
 records, against the ground truth:
@@ -38,6 +45,7 @@ import json
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -46,14 +54,58 @@ CORRECT = (5.0, 2.0)
 NEAR = ((10.0, 4.0), (20.0, 8.0))  # looser boxes: hypotheses in ICP's basin, not yet right
 OVERLAP_RADIUS = 0.6
 CLASSES = ("refinement", "selection", "overlap", "coloring", "matching")
+RMSE_MAX = 0.2  # m: 3DMatch's registration-recall criterion (indoor)
+RMSE_POINTS = 20_000  # source points the RMSE is taken on (as the benchmark runner)
 
 
-def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed: int = 0) -> dict:
+@dataclass(frozen=True)
+class Criteria:
+    """What "correct", "near", "in the overlap" and "registered" mean for one kind of data."""
+
+    correct: tuple[float, float] = CORRECT  # (deg, m) a hypothesis within this box is correct
+    near: tuple[tuple[float, float], ...] = NEAR
+    overlap_radius: float = OVERLAP_RADIUS  # m
+    rmse_max: float | None = None  # m; None: registered = within the normal precision
+
+    @classmethod
+    def for_preset(cls, name: str) -> "Criteria":
+        """Outdoor as above; indoor / object lengths scaled by the preset's voxel / 0.3 m and
+        judged by RMSE < 0.2 m (indoor) or < 0.2 m scaled (object)."""
+        if name == "outdoor":
+            return cls()
+        from umereg.config import preset
+
+        s = preset(name).sem.voxel_size / 0.3
+        indoor_scale = 0.025 / 0.3  # the 0.2 m RMSE bar belongs to indoor's 2.5 cm voxel
+        return cls(correct=(CORRECT[0], CORRECT[1] * s), near=tuple((a, b * s) for a, b in NEAR),
+                   overlap_radius=OVERLAP_RADIUS * s, rmse_max=RMSE_MAX * s / indoor_scale)
+
+    def registered(self, T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> bool:
+        from umereg.geometry import transform_points
+        from umereg.metrics import NORMAL_PRECISION, registration_errors
+
+        if self.rmse_max is None:
+            rre, rte_ = registration_errors(T_est, T_gt)
+            return bool(rre <= NORMAL_PRECISION[0] and rte_ <= NORMAL_PRECISION[1])
+        return _rmse(T_est, T_gt, source) < self.rmse_max
+
+
+def _rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> float:
+    from umereg.geometry import transform_points
+
+    sub = source if len(source) <= RMSE_POINTS else source[np.random.default_rng(0).choice(len(source), RMSE_POINTS, replace=False)]
+    diff = transform_points(T_est, sub) - transform_points(T_gt, sub)
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+
+
+def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed: int = 0,
+            criteria: Criteria = Criteria()) -> dict:
     """Register one pair with diagnostics and take it apart (see the module docstring)."""
+    CORRECT, NEAR, OVERLAP_RADIUS = criteria.correct, criteria.near, criteria.overlap_radius
     from umereg.estimation import rtume
     from umereg.geometry import KDTree, make_T, transform_points, translation_T
     from umereg.refinement import refine_prepared
-    from umereg.metrics import NORMAL_PRECISION, registration_errors, rre_deg, rte
+    from umereg.metrics import registration_errors, rre_deg, rte
     from umereg.ume.descriptors import local_ume
 
     res = reg.register(source, target, diagnostics=True)
@@ -70,7 +122,8 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     best_correct_rank = int(rank_of[correct].min()) if correct.any() else None
     rre_f, rte_f = registration_errors(res.T_target_source, T_gt)
     rre_c, rte_c = registration_errors(res.T_target_source_coarse, T_gt)
-    ok = bool(rre_f <= NORMAL_PRECISION[0] and rte_f <= NORMAL_PRECISION[1])
+    source = np.asarray(source, dtype=np.float64)
+    ok = criteria.registered(res.T_target_source, T_gt, source)
     coarse_ok = bool(rre_c <= CORRECT[0] and rte_c <= CORRECT[1])
 
     # overlap and keypoints in it
@@ -117,8 +170,7 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
         p = d["passes"][near_pass - 1]
         T_n = refine_prepared(src.icp, tgt.icp, make_T(p["R"][near_j], p["t"][near_j]), reg.config.refinement,
                               max(1, reg.config.n_threads))
-        e_n = registration_errors(translation_T(tgt.origin) @ T_n @ translation_T(-src.origin), T_gt)
-        near_icp_ok = bool(e_n[0] <= NORMAL_PRECISION[0] and e_n[1] <= NORMAL_PRECISION[1])
+        near_icp_ok = criteria.registered(translation_T(tgt.origin) @ T_n @ translation_T(-src.origin), T_gt, source)
     # matching precision: target keypoint of the match near the GT position of the source keypoint
     gt_pos = kp_moved[d["match_source"]]
     match_prec = float(np.mean(np.linalg.norm(tgt.keypoints[d["match_target"]] - gt_pos, axis=1) <= CORRECT[1]))
@@ -138,6 +190,7 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     return {
         "ok": ok, "class": cls, "rre": float(rre_f), "rte": float(rte_f), "rre_coarse": float(rre_c),
         "rte_coarse": float(rte_c), "coarse_ok": coarse_ok,
+        "rmse": _rmse(res.T_target_source, T_gt, source),
         "n_hypotheses": int(len(correct)), "n_correct": int(correct.sum()),
         "best_hyp_rre": float(e_r[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),
         "best_hyp_rte": float(e_t[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),
@@ -173,7 +226,7 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def markdown(summary: dict) -> str:
-    lines = ["| list | pairs | RR normal | " + " | ".join(CLASSES) + " | oracle share (median, all / failed) | match precision "
+    lines = ["| list | pairs | RR (normal; indoor: RMSE < 0.2 m) | " + " | ".join(CLASSES) + " | oracle share (median, all / failed) | match precision "
              "| failures ICP fixes from a near hypothesis (its coarse ranks) |",
              "|---|---|---|" + "---|" * len(CLASSES) + "---|---|---|"]
     for name, s in summary.items():
@@ -220,14 +273,35 @@ def compare_markdown(before: Path, after: Path) -> str:
     return "\n".join(out)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _open_list(name: str, indoor_root: Path | None):
+    """A synthetic outdoor list by name, or ``indoor:3DMatch`` / ``indoor:3DLoMatch``."""
+    if name.startswith("indoor:"):
+        from umereg.benchmarks.synthetic import default_cache_dir
+        from umereg.datasets.threedmatch import load_3dmatch
+
+        root = indoor_root or default_cache_dir("indoor_lists_v1")
+        if not (root / "lists.json").is_file():
+            raise SystemExit(f"no indoor lists in {root}: build them with umereg make-benchmark --dataset indoor"
+                             + ("" if indoor_root is None else f" --root {root}"))
+        return load_3dmatch(root, root, benchmark=name.split(":", 1)[1])
     from umereg.benchmarks.synthetic import open_synthetic
+
+    return open_synthetic(name)
+
+
+def main(argv: list[str] | None = None) -> int:
     from umereg.cli.app import parse_overrides
     from umereg.config import preset
     from umereg.pipeline import Registrar
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--lists", nargs="+", default=["kitti", "rotkitti", "lokitti"])
+    ap.add_argument("--lists", nargs="+", default=["kitti", "rotkitti", "lokitti"],
+                    help="synthetic outdoor lists (kitti rotkitti lokitti) or indoor:3DMatch indoor:3DLoMatch")
+    ap.add_argument("--indoor-root", type=Path, help="where the indoor lists are (default: make-benchmark's cache)")
+    ap.add_argument("--preset", choices=["outdoor", "indoor", "object"],
+                    help="default: indoor for indoor lists, else outdoor; also sets the criteria")
+    ap.add_argument("--coloring", choices=["auto", "geometric", "learned"])
+    ap.add_argument("--weights", type=Path, help="learned coloring weights (.pt)")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--every", type=int, default=1, help="every k-th pair of each list")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value")
@@ -242,9 +316,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if a.out is None:
         ap.error("--out is required")
+    if a.weights is not None and not a.weights.is_file():
+        ap.error(f"weights file not found: {a.weights}")
+    indoor = [n.startswith("indoor:") for n in a.lists]
+    if any(indoor) and not all(indoor):
+        ap.error("indoor and outdoor lists need different presets: run them separately")
+    preset_name = a.preset or ("indoor" if all(indoor) else "outdoor")
+    over = parse_overrides(a.set)
+    if a.coloring:
+        over["coloring.kind"] = a.coloring
+    if a.weights is not None:
+        over["coloring.weights"] = str(a.weights)
+    lists = [_open_list(n, a.indoor_root) for n in a.lists]
     a.out.mkdir(parents=True, exist_ok=True)
-    cfg = preset("outdoor").with_overrides(**parse_overrides(a.set))
+    cfg = preset(preset_name).with_overrides(**over)
     cfg.save(a.out / "config.json")
+    criteria = Criteria.for_preset(preset_name)
     reg = Registrar(cfg)
     rows_path = a.out / "rows.jsonl"
     done = set()
@@ -257,21 +344,22 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     with open(rows_path, "a") as fh, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for name in a.lists:
-            pl = open_synthetic(name)
+        for name, pl in zip(a.lists, lists):
             for i, pair in enumerate(pl):
                 if i % a.every or (name, pair.id) in done:
                     continue
                 s, t = pair.load()
                 row = {"list": name, "id": pair.id, "distance_m": pair.metadata.get("distance_m"),
-                       "rotation_deg": pair.metadata.get("rotation_deg"), **analyse(reg, s, t, pair.T_target_source)}
+                       "rotation_deg": pair.metadata.get("rotation_deg"), "overlap_list": pair.metadata.get("overlap"),
+                       **analyse(reg, s, t, pair.T_target_source, criteria=criteria)}
                 rows.append(row)
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()
                 print(f"{name} {pair.id}: {'ok' if row['ok'] else row['class']}, correct hyps {row['n_correct']}, "
                       f"oracle {row['oracle_share']}, overlap {row['overlap']:.2f} ({time.time() - t0:.0f} s)", flush=True)
     summary = summarise(rows)
-    (a.out / "summary.json").write_text(json.dumps({"command": " ".join(sys.argv), "lists": summary}, indent=2))
+    (a.out / "summary.json").write_text(json.dumps({"command": " ".join(sys.argv), "criteria": criteria.__dict__,
+                                                    "lists": summary}, indent=2))
     print(markdown(summary))
     return 0
 

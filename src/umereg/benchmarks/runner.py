@@ -237,10 +237,34 @@ class BenchJob:
 
 
 def load_results(run_dir: str | Path) -> list[dict[str, Any]]:
-    """Records of ``results.jsonl`` (a truncated last line from a crash is ignored)."""
+    """Records of ``results.jsonl`` (a truncated last line from a crash is ignored; a pair
+    recorded twice - two runs into one folder before runs locked it - counts once, first)."""
     from umereg.batch.runner import read_jsonl
 
-    return read_jsonl(Path(run_dir) / RESULTS_FILE)
+    seen: set[str] = set()
+    out = []
+    for r in read_jsonl(Path(run_dir) / RESULTS_FILE):
+        if r.get("id") not in seen:
+            seen.add(r.get("id"))
+            out.append(r)
+    return out
+
+
+LOCK_FILE = ".lock"
+
+
+def _lock_run(out: Path):
+    """Hold ``out/.lock`` (an advisory lock, released when the returned file closes): a
+    second run into the same folder at the same time would write each pair twice."""
+    import fcntl
+
+    fh = open(out / LOCK_FILE, "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise InputError(f"another benchmark run is writing to {out}; wait for it or use another --out") from None
+    return fh
 
 
 def _identity_of(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -288,6 +312,7 @@ def run_benchmark(
     resolved = m.resolve(options)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run(out)  # held to the end of the run (closed on return, or with the frame on an error)
     workers = max(1, int(workers))
     threads = int(threads or _default_threads())
     per_worker = max(1, threads // workers)
@@ -380,6 +405,7 @@ def run_benchmark(
         plot_cre_cdf({m.name: [r.get("cre") for r in records]}, out / "cre_cdf.png", title)
         plot_error_scatter([r.get("rre_deg") for r in records], [r.get("rte_m") for r in records],
                            out / "errors_scatter.png", title)
+    lock.close()
     return summary
 
 
