@@ -19,11 +19,14 @@ score by ``1 - max(share_source, share_target)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from umereg.geometry import transform_points, voxel_downsample
+
+# scipy.spatial is imported where it is used: it imports scipy.linalg, which the register
+# command's start-up avoids (umereg.cli.startup) and outdoor registration never needs
 
 __all__ = ["InteriorCloud", "prepare_interior", "unexplained_share", "interior_shares"]
 
@@ -34,7 +37,7 @@ class InteriorCloud:
 
     points: np.ndarray  # (n, 3) float64
     planes: np.ndarray | None  # (f, 4) the hull's facets, n.x + d <= 0 inside; None: the points span no volume
-    tree: cKDTree
+    tree: Any  # scipy.spatial.cKDTree
 
     def inside(self, points: np.ndarray) -> np.ndarray:
         """(m,) bool: which ``points`` lie inside the convex hull (on it counts as inside)."""
@@ -49,6 +52,8 @@ class InteriorCloud:
 
 def prepare_interior(points: np.ndarray, voxel_size: float) -> InteriorCloud:
     """Voxelise ``points`` at ``voxel_size`` and build their hull and kd-tree once."""
+    from scipy.spatial import ConvexHull, QhullError, cKDTree
+
     pts = np.ascontiguousarray(voxel_downsample(np.asarray(points, dtype=np.float64)[:, :3], voxel_size)[0])
     try:
         planes = ConvexHull(pts).equations if len(pts) >= 4 else None

@@ -16,7 +16,8 @@ over those keypoints when the second pass's disagree too. When the first pass wa
 and the clouds are sensor-frame scans (``config.sensor_frame``), ``umereg.verification``
 re-checks the answer against the best hypotheses of every pass (cheap wide ICP, free-space
 test, exact score) and may replace it; with ``verification.without_sensors`` (the indoor
-preset's fused fragments) the same runs without the free-space test. The result's
+preset's fused fragments) the same runs without the free-space test, each candidate's
+score weighed by ``umereg.interior`` (points put inside the other cloud but on nothing). The result's
 ``p_correct`` / ``verdict`` come from ``umereg.trust`` on the signals of the chosen answer.
 
 Precision: each cloud is equalised in its own frame (float64), then centred on the mean

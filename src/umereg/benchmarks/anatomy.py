@@ -81,7 +81,7 @@ class Criteria:
                    overlap_radius=OVERLAP_RADIUS * s, rmse_max=RMSE_MAX * s / indoor_scale)
 
     def registered(self, T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> bool:
-        from umereg.geometry import transform_points
+        """Whether ``T_est`` counts as right against ``T_gt`` (``source``: the source points)."""
         from umereg.metrics import NORMAL_PRECISION, registration_errors
 
         if self.rmse_max is None:
@@ -91,6 +91,7 @@ class Criteria:
 
 
 def _rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> float:
+    """RMSE of (up to RMSE_POINTS, seeded) source points under ``T_est`` vs ``T_gt``."""
     from umereg.geometry import transform_points
 
     sub = source if len(source) <= RMSE_POINTS else source[np.random.default_rng(0).choice(len(source), RMSE_POINTS, replace=False)]
