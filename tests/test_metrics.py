@@ -39,3 +39,14 @@ def test_rmse_under():
     assert rmse_under(np.eye(4), src, tgt) == pytest.approx(0.1)
     with pytest.raises(ValueError):
         rmse_under(np.eye(4), src, tgt[:1])
+
+
+def test_rmse_against_truth_is_the_rmse_of_the_source_under_both_transforms():
+    from umereg.geometry import make_T
+    from umereg.metrics import rmse_against_truth
+
+    pts = np.random.default_rng(0).uniform(-1, 1, (30_000, 3))
+    shift = make_T(np.eye(3), np.array([0.3, 0.0, 0.4]))
+    assert rmse_against_truth(shift, np.eye(4), pts) == pytest.approx(0.5)  # on a 20 000-point subsample
+    assert rmse_against_truth(np.eye(4), np.eye(4), pts[:10]) == 0.0
+    assert rmse_against_truth(shift, np.eye(4), pts[:0]) is None

@@ -19,14 +19,13 @@ score by ``1 - max(share_source, share_target)``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from umereg.geometry import transform_points, voxel_downsample
+from umereg.geometry import KDTree, transform_points, voxel_downsample
 
-# scipy.spatial is imported where it is used: it imports scipy.linalg, which the register
-# command's start-up avoids (umereg.cli.startup) and outdoor registration never needs
+# scipy.spatial (the hull) is imported where it is used: it imports scipy.linalg, which the
+# register command's start-up avoids (umereg.cli.startup) and outdoor registration never needs
 
 __all__ = ["InteriorCloud", "prepare_interior", "unexplained_share", "interior_shares"]
 
@@ -37,7 +36,7 @@ class InteriorCloud:
 
     points: np.ndarray  # (n, 3) float64
     planes: np.ndarray | None  # (f, 4) the hull's facets, n.x + d <= 0 inside; None: the points span no volume
-    tree: Any  # scipy.spatial.cKDTree
+    tree: KDTree
 
     def inside(self, points: np.ndarray) -> np.ndarray:
         """(m,) bool: which ``points`` lie inside the convex hull (on it counts as inside)."""
@@ -52,14 +51,14 @@ class InteriorCloud:
 
 def prepare_interior(points: np.ndarray, voxel_size: float) -> InteriorCloud:
     """Voxelise ``points`` at ``voxel_size`` and build their hull and kd-tree once."""
-    from scipy.spatial import ConvexHull, QhullError, cKDTree
+    from scipy.spatial import ConvexHull, QhullError
 
     pts = np.ascontiguousarray(voxel_downsample(np.asarray(points, dtype=np.float64)[:, :3], voxel_size)[0])
     try:
         planes = ConvexHull(pts).equations if len(pts) >= 4 else None
     except QhullError:  # flat or degenerate: no interior
         planes = None
-    return InteriorCloud(pts, planes, cKDTree(pts))
+    return InteriorCloud(pts, planes, KDTree(pts, n_threads=1))
 
 
 def unexplained_share(moved: np.ndarray, other: InteriorCloud, distance: float) -> float:
@@ -70,7 +69,7 @@ def unexplained_share(moved: np.ndarray, other: InteriorCloud, distance: float) 
     inside = other.inside(moved)
     if not inside.any():
         return 0.0
-    d, _ = other.tree.query(moved[inside], k=1)
+    d, _ = other.tree.nearest(np.ascontiguousarray(moved[inside]))
     return float(np.mean(d > distance))
 
 

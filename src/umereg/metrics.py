@@ -77,3 +77,19 @@ def rmse_under(T: np.ndarray, source_points: np.ndarray, target_points: np.ndarr
         raise ValueError("source_points and target_points must be matching (N, 3) arrays")
     d = transform_points(T, source_points) - target_points
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+RMSE_POINTS = 20_000  # source points an estimate's RMSE is taken on (seeded subsample)
+
+
+def rmse_against_truth(T_est: np.ndarray, T_gt: np.ndarray, source_points: np.ndarray,
+                       max_points: int = RMSE_POINTS) -> float | None:
+    """RMSE of the source points under ``T_est`` against under ``T_gt`` (3DMatch's RR counts
+    < 0.2 m), on at most ``max_points`` of them (a seeded subsample); None for no points."""
+    src = np.asarray(source_points)
+    if len(src) > max_points:
+        src = src[np.random.default_rng(0).choice(len(src), max_points, replace=False)]
+    if len(src) == 0:
+        return None
+    diff = transform_points(T_est, src) - transform_points(T_gt, src)
+    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))

@@ -54,11 +54,12 @@ class IcpCloud:
         key = (float(max(voxel_size, 0.0)), int(num_neighbors))
         with self._lock:  # batch workers may share a cloud: estimate once
             c = self._covariances.get(key)
-            if c is None:
-                pts = voxel_downsample(self.points, voxel_size)[0] if voxel_size > 0 else self.points
+            if c is None:  # the plain cloud's points (and, at full resolution, its kd-tree) reused
+                pts = np.asarray(self.coarser(voxel_size).points())[:, :3] if voxel_size > 0 else self.points
                 c = small_gicp.PointCloud(np.ascontiguousarray(pts, dtype=np.float64))
-                small_gicp.estimate_covariances(c, small_gicp.KdTree(c, num_threads=max(1, n_threads)),
-                                                num_neighbors=int(num_neighbors), num_threads=max(1, n_threads))
+                tree = self.tree if voxel_size <= 0 else small_gicp.KdTree(c, num_threads=max(1, n_threads))
+                small_gicp.estimate_covariances(c, tree, num_neighbors=int(num_neighbors),
+                                                num_threads=max(1, n_threads))
                 self._covariances[key] = c
         return c
 

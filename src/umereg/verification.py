@@ -76,27 +76,16 @@ def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer,
     viol, viol_rev, tilt = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     if (source_sensor is None) != (target_sensor is None):
         raise ValueError("give both sensor positions or neither")
-    if source_sensor is None:  # no sensors: refine and score every candidate, weigh by the interior test
-        for c in range(n):
-            T[c] = wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
-                            config.max_iterations, n_threads)
-        exact, passed, best = _score(T, np.all(np.isfinite(T.reshape(n, -1)), axis=1), scorer)
-        shares = np.full((n, 2), np.nan)
-        if config.interior and passed.sum() > 1:
-            cloud_s = prepare_interior(source.points, config.interior_voxel)
-            cloud_t = prepare_interior(target.points, config.interior_voxel)
-            for c in np.flatnonzero(passed):
-                shares[c] = interior_shares(cloud_s, cloud_t, T[c], config.interior_distance)
-            u = shares[passed].max(axis=1)
-            weighed = exact[passed] - np.abs(exact[passed]) * u  # exact x (1 - u) for positive scores
-            best = int(np.flatnonzero(passed)[np.argmax(weighed)])
-        return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best, shares)
-    image_target = range_image(target.points, target_sensor, d, freespace)
-    image_source = range_image(source.points, source_sensor, d, freespace)
+    sensors = source_sensor is not None
+    if sensors:
+        image_target = range_image(target.points, target_sensor, d, freespace)
+        image_source = range_image(source.points, source_sensor, d, freespace)
 
     def test(c: int) -> bool:
         T[c] = wide_icp(source, target, T0[c], config.voxel_size, tuple(config.correspondences),
                         config.max_iterations, n_threads)
+        if not sensors:  # nothing to test: every refined candidate is scored
+            return bool(np.all(np.isfinite(T[c])))
         viol[c], _ = violations(source.points, T[c], target_sensor, image_target, d, freespace)
         viol_rev[c], _ = violations(target.points, np.linalg.inv(T[c]), source_sensor, image_source, d, freespace)
         tilt[c] = tilt_deg(T[c])
@@ -105,13 +94,25 @@ def verify(T_candidates: np.ndarray, source: IcpCloud, target: IcpCloud, scorer,
                         and tilt[c] <= config.max_tilt_deg)
 
     passed = np.zeros(n, bool)
-    if config.answer_first and test(0):  # the answer passes: it stands (unscored), nothing else is refined
+    answer_first = config.answer_first and sensors  # without a test, the answer would always "pass"
+    if answer_first and test(0):  # the answer passes: it stands (unscored), nothing else is refined
         passed[0] = True
         return VerificationResult(T, np.full(n, np.nan), viol, viol_rev, tilt, passed, 0)
-    for c in range(1 if config.answer_first else 0, n):
+    for c in range(1 if answer_first else 0, n):
         passed[c] = test(c)
     exact, passed, best = _score(T, passed, scorer)
-    return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best)
+    if sensors:
+        return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best)
+    shares = np.full((n, 2), np.nan)
+    if config.interior and passed.sum() > 1:  # weigh each score by the interior test (umereg.interior)
+        cloud_s = prepare_interior(source.points, config.interior_voxel)
+        cloud_t = prepare_interior(target.points, config.interior_voxel)
+        for c in np.flatnonzero(passed):
+            shares[c] = interior_shares(cloud_s, cloud_t, T[c], config.interior_distance)
+        u = shares[passed].max(axis=1)
+        weighed = exact[passed] - np.abs(exact[passed]) * u  # exact x (1 - u) for positive scores
+        best = int(np.flatnonzero(passed)[np.argmax(weighed)])
+    return VerificationResult(T, exact, viol, viol_rev, tilt, passed, best, shares)
 
 
 def _score(T: np.ndarray, passed: np.ndarray, scorer) -> tuple[np.ndarray, np.ndarray, int]:

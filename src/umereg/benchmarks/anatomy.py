@@ -55,7 +55,6 @@ NEAR = ((10.0, 4.0), (20.0, 8.0))  # looser boxes: hypotheses in ICP's basin, no
 OVERLAP_RADIUS = 0.6
 CLASSES = ("refinement", "selection", "overlap", "coloring", "matching")
 RMSE_MAX = 0.2  # m: 3DMatch's registration-recall criterion (indoor)
-RMSE_POINTS = 20_000  # source points the RMSE is taken on (as the benchmark runner)
 
 
 @dataclass(frozen=True)
@@ -82,21 +81,12 @@ class Criteria:
 
     def registered(self, T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> bool:
         """Whether ``T_est`` counts as right against ``T_gt`` (``source``: the source points)."""
-        from umereg.metrics import NORMAL_PRECISION, registration_errors
+        from umereg.metrics import NORMAL_PRECISION, registration_errors, rmse_against_truth
 
         if self.rmse_max is None:
             rre, rte_ = registration_errors(T_est, T_gt)
             return bool(rre <= NORMAL_PRECISION[0] and rte_ <= NORMAL_PRECISION[1])
-        return _rmse(T_est, T_gt, source) < self.rmse_max
-
-
-def _rmse(T_est: np.ndarray, T_gt: np.ndarray, source: np.ndarray) -> float:
-    """RMSE of (up to RMSE_POINTS, seeded) source points under ``T_est`` vs ``T_gt``."""
-    from umereg.geometry import transform_points
-
-    sub = source if len(source) <= RMSE_POINTS else source[np.random.default_rng(0).choice(len(source), RMSE_POINTS, replace=False)]
-    diff = transform_points(T_est, sub) - transform_points(T_gt, sub)
-    return float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+        return rmse_against_truth(T_est, T_gt, source) < self.rmse_max
 
 
 def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed: int = 0,
@@ -106,7 +96,7 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     from umereg.estimation import rtume
     from umereg.geometry import KDTree, make_T, transform_points, translation_T
     from umereg.refinement import refine_prepared
-    from umereg.metrics import registration_errors, rre_deg, rte
+    from umereg.metrics import registration_errors, rmse_against_truth, rre_deg, rte
     from umereg.ume.descriptors import local_ume
 
     res = reg.register(source, target, diagnostics=True)
@@ -191,7 +181,7 @@ def analyse(reg, source: np.ndarray, target: np.ndarray, T_gt: np.ndarray, seed:
     return {
         "ok": ok, "class": cls, "rre": float(rre_f), "rte": float(rte_f), "rre_coarse": float(rre_c),
         "rte_coarse": float(rte_c), "coarse_ok": coarse_ok,
-        "rmse": _rmse(res.T_target_source, T_gt, source),
+        "rmse": rmse_against_truth(res.T_target_source, T_gt, source),
         "n_hypotheses": int(len(correct)), "n_correct": int(correct.sum()),
         "best_hyp_rre": float(e_r[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),
         "best_hyp_rte": float(e_t[np.argmin(e_r / CORRECT[0] + e_t / CORRECT[1])]),

@@ -35,14 +35,13 @@ from umereg.benchmarks.summary import json_clean, summarize, summary_table
 from umereg.datasets import KittiOdometry, PairDataset, PairList, load_3dmatch, nuscenes_layout, open_pairs
 from umereg.errors import DegenerateInputError, InputError
 from umereg.geometry import transform_points
-from umereg.metrics import cre, registration_errors
+from umereg.metrics import cre, registration_errors, rmse_against_truth
 
 RESULTS_FILE = "results.jsonl"
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
 DATASET_KINDS = ("kitti", "nuscenes", "3dmatch", "synthetic", "pairs")
 INLIER_THRESHOLD = {"3dmatch": 0.1}  # metres; 0.6 m (normal-precision RTE) elsewhere
-RMSE_POINTS = 20_000
 
 
 # --------------------------------------------------------------------------- datasets
@@ -161,9 +160,7 @@ def evaluate_pair(
     rec["time_s"] = time.perf_counter() - t0
     rre, rte = registration_errors(T_est, T_gt)
     rec.update(rre_deg=float(rre), rte_m=float(rte), cre=float(cre(T_est, T_gt)))
-    sub = src if len(src) <= RMSE_POINTS else src[np.random.default_rng(0).choice(len(src), RMSE_POINTS, replace=False)]
-    diff = transform_points(T_est, sub) - transform_points(T_gt, sub)
-    rec["rmse_m"] = float(np.sqrt(np.mean(np.sum(diff * diff, axis=1)))) if len(sub) else None
+    rec["rmse_m"] = rmse_against_truth(T_est, T_gt, src)
     extras = dict(extras or {})
     Tc = extras.pop("T_coarse", None)
     if Tc is not None:
@@ -254,8 +251,9 @@ LOCK_FILE = ".lock"
 
 
 def _lock_run(out: Path):
-    """Hold ``out/.lock`` (an advisory lock, released when the returned file closes): a
-    second run into the same folder at the same time would write each pair twice."""
+    """Hold ``out/.lock`` (an advisory lock) while the returned file is open - use it as a
+    context manager: a second run into the same folder at the same time would write each
+    pair twice."""
     import fcntl
 
     fh = open(out / LOCK_FILE, "w")
@@ -312,101 +310,100 @@ def run_benchmark(
     resolved = m.resolve(options)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    lock = _lock_run(out)  # held to the end of the run (closed on return, or with the frame on an error)
-    workers = max(1, int(workers))
-    threads = int(threads or _default_threads())
-    per_worker = max(1, threads // workers)
-    kind = dataset_kind or "pairs"
-    inlier_threshold = INLIER_THRESHOLD.get(kind, 0.6)
+    with _lock_run(out):  # held to the end of the run, error or not
+        workers = max(1, int(workers))
+        threads = int(threads or _default_threads())
+        per_worker = max(1, threads // workers)
+        kind = dataset_kind or "pairs"
+        inlier_threshold = INLIER_THRESHOLD.get(kind, 0.6)
 
-    cfg = {
-        "method": m.name,
-        "options": resolved,
-        "dataset_kind": kind,
-        "dataset_name": getattr(dataset, "name", "?"),
-        "dataset": _jsonable(dict(info or {}, **getattr(dataset, "info", {}))),
-        "umereg_version": __version__,
-        "inlier_threshold_m": inlier_threshold,
-        "run": {"workers": workers, "threads_per_worker": per_worker, "engine": engine},
-    }
-    cfg_path, res_path = out / CONFIG_FILE, out / RESULTS_FILE
-    if restart:
-        for f in (res_path, out / SUMMARY_FILE):
-            if f.exists():
-                f.unlink()
-    elif cfg_path.is_file() and res_path.is_file():
-        try:
-            old = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError:
-            old = {}
-        if _identity_of(json_clean(old)) != _identity_of(json_clean(cfg)):
-            raise InputError(
-                f"{out} holds a run with a different method, configuration or dataset; "
-                "use another --out or pass --restart to discard it"
-            )
-    cfg_path.write_text(json.dumps(json_clean(cfg), indent=2) + "\n")
+        cfg = {
+            "method": m.name,
+            "options": resolved,
+            "dataset_kind": kind,
+            "dataset_name": getattr(dataset, "name", "?"),
+            "dataset": _jsonable(dict(info or {}, **getattr(dataset, "info", {}))),
+            "umereg_version": __version__,
+            "inlier_threshold_m": inlier_threshold,
+            "run": {"workers": workers, "threads_per_worker": per_worker, "engine": engine},
+        }
+        cfg_path, res_path = out / CONFIG_FILE, out / RESULTS_FILE
+        if restart:
+            for f in (res_path, out / SUMMARY_FILE):
+                if f.exists():
+                    f.unlink()
+        elif cfg_path.is_file() and res_path.is_file():
+            try:
+                old = json.loads(cfg_path.read_text())
+            except json.JSONDecodeError:
+                old = {}
+            if _identity_of(json_clean(old)) != _identity_of(json_clean(cfg)):
+                raise InputError(
+                    f"{out} holds a run with a different method, configuration or dataset; "
+                    "use another --out or pass --restart to discard it"
+                )
+        cfg_path.write_text(json.dumps(json_clean(cfg), indent=2) + "\n")
 
-    if int(every) < 1:
-        raise InputError(f"every must be >= 1, got {every}")
-    indices = list(range(0, len(dataset), int(every)))
-    if limit is not None:
-        indices = indices[: max(0, int(limit))]
-    selected = [dataset[i] for i in indices]
-    for k, p in zip(indices, selected):
-        p.metadata.setdefault("index", k)
-    done = {r["id"]: r for r in load_results(out)}
-    todo = [p for p in selected if p.id not in done]
-    run_opts = {**resolved, "n_threads": per_worker}
+        if int(every) < 1:
+            raise InputError(f"every must be >= 1, got {every}")
+        indices = list(range(0, len(dataset), int(every)))
+        if limit is not None:
+            indices = indices[: max(0, int(limit))]
+        selected = [dataset[i] for i in indices]
+        for k, p in zip(indices, selected):
+            p.metadata.setdefault("index", k)
+        done = {r["id"]: r for r in load_results(out)}
+        todo = [p for p in selected if p.id not in done]
+        run_opts = {**resolved, "n_threads": per_worker}
 
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    console = console or Console(stderr=True)
-    new_records: list[dict[str, Any]] = []
+        console = console or Console(stderr=True)
+        new_records: list[dict[str, Any]] = []
 
-    def status() -> str:
-        recs = [r for r in new_records if not r.get("failed")]
-        ok = sum(1 for r in new_records if (r["rre_deg"] <= 1.5 and r["rte_m"] <= 0.6 and not r.get("failed")))
-        return f"RR normal {100 * ok / max(1, len(new_records)):.0f}% of {len(new_records)} new ({len(new_records) - len(recs)} errors)"
+        def status() -> str:
+            recs = [r for r in new_records if not r.get("failed")]
+            ok = sum(1 for r in new_records if (r["rre_deg"] <= 1.5 and r["rte_m"] <= 0.6 and not r.get("failed")))
+            return f"RR normal {100 * ok / max(1, len(new_records)):.0f}% of {len(new_records)} new ({len(new_records) - len(recs)} errors)"
 
-    with open(res_path, "a") as fh, Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
-        console=console, disable=not progress, transient=False,
-    ) as bar:
-        task = bar.add_task(f"{m.name} on {cfg['dataset_name']}", total=len(todo), status=f"{len(done)} done before")
+        with open(res_path, "a") as fh, Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
+            console=console, disable=not progress, transient=False,
+        ) as bar:
+            task = bar.add_task(f"{m.name} on {cfg['dataset_name']}", total=len(todo), status=f"{len(done)} done before")
 
-        def emit(rec: dict[str, Any]) -> None:
-            fh.write(json.dumps(rec) + "\n")
-            fh.flush()
-            new_records.append(rec)
-            bar.update(task, advance=1, status=status())
+            def emit(rec: dict[str, Any]) -> None:
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                new_records.append(rec)
+                bar.update(task, advance=1, status=status())
 
-        if todo:
-            from umereg.batch.engines import make_engine
-            from umereg.batch.plan import Task
+            if todo:
+                from umereg.batch.engines import make_engine
+                from umereg.batch.plan import Task
 
-            job = BenchJob(m, run_opts, inlier_threshold, per_worker)
-            eng = make_engine(engine, workers, address=address)
-            tasks = [Task(k, [p], clouds=frozenset()) for k, p in enumerate(todo)]
-            eng.run(job, tasks, emit)
+                job = BenchJob(m, run_opts, inlier_threshold, per_worker)
+                eng = make_engine(engine, workers, address=address)
+                tasks = [Task(k, [p], clouds=frozenset()) for k, p in enumerate(todo)]
+                eng.run(job, tasks, emit)
 
-    ids = [p.id for p in selected]
-    by_id = {r["id"]: r for r in load_results(out)}
-    records = [by_id[i] for i in ids if i in by_id]
-    summary = summarize(records, kind, method=m.name, dataset=cfg["dataset_name"], dataset_kind=kind,
-                        n_new=len(new_records), n_resumed=len(selected) - len(todo),
-                        selection={"n_list": len(dataset), "every": int(every), "limit": limit})
-    (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-    if plots and records:
-        from umereg.benchmarks.plots import plot_cre_cdf, plot_error_scatter
+        ids = [p.id for p in selected]
+        by_id = {r["id"]: r for r in load_results(out)}
+        records = [by_id[i] for i in ids if i in by_id]
+        summary = summarize(records, kind, method=m.name, dataset=cfg["dataset_name"], dataset_kind=kind,
+                            n_new=len(new_records), n_resumed=len(selected) - len(todo),
+                            selection={"n_list": len(dataset), "every": int(every), "limit": limit})
+        (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        if plots and records:
+            from umereg.benchmarks.plots import plot_cre_cdf, plot_error_scatter
 
-        title = f"{m.name} on {cfg['dataset_name']}"
-        plot_cre_cdf({m.name: [r.get("cre") for r in records]}, out / "cre_cdf.png", title)
-        plot_error_scatter([r.get("rre_deg") for r in records], [r.get("rte_m") for r in records],
-                           out / "errors_scatter.png", title)
-    lock.close()
-    return summary
+            title = f"{m.name} on {cfg['dataset_name']}"
+            plot_cre_cdf({m.name: [r.get("cre") for r in records]}, out / "cre_cdf.png", title)
+            plot_error_scatter([r.get("rre_deg") for r in records], [r.get("rte_m") for r in records],
+                               out / "errors_scatter.png", title)
+        return summary
 
 
 # --------------------------------------------------------------------------- compare
