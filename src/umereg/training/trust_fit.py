@@ -4,6 +4,8 @@
     python -m umereg.training.trust_fit fit      # -> src/umereg/weights/trust_outdoor.json
     python -m umereg.training.trust_fit resignal # add signals new since a row was built (no registration)
     python -m umereg.training.trust_fit evaluate --rows DIR   # the shipped model on rebuilt held-out rows
+    python -m umereg.training.trust_fit build|fit|evaluate --preset indoor ...  # depth fragments:
+        # rows in training/trust_indoor (umereg.training.trust_indoor), -> src/umereg/weights/trust_indoor.json
 
 ``fit`` reads only the rows of ``training/trust/*.jsonl`` (``umereg.training.trust_data``;
 it never registers, so it can be redone at no cost): it standardises the features of
@@ -42,10 +44,12 @@ from umereg.training.trust_data import (  # noqa: F401 - the CLI's build goes th
 # =========================================================================== fit
 
 
-def design(rows: list[dict], names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def design(rows: list[dict], names: tuple[str, ...], scales=None) -> tuple[np.ndarray, np.ndarray]:
+    """Features (``umereg.trust.features``, lengths in the preset's ``scales``; None: outdoor) and labels."""
     from umereg.trust import features
 
-    X = np.array([[features(r["signals"], r["passes"], None, names)[n] for n in names] for r in rows], dtype=np.float64)
+    X = np.array([[features(r["signals"], r["passes"], scales, names)[n] for n in names] for r in rows],
+                 dtype=np.float64)
     y = np.array([1.0 if r["correct"] else 0.0 for r in rows])
     return X, y
 
@@ -185,7 +189,7 @@ def choose_thresholds(p: np.ndarray, y: np.ndarray, max_wrong: float = 0.01, max
 
 
 def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str, bins: int = 10,
-                     thresholds: dict | None = None) -> None:
+                     thresholds: dict | None = None, right: str = "1.5 deg, 0.6 m") -> None:
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -211,7 +215,7 @@ def reliability_plot(sets: dict[str, tuple[np.ndarray, np.ndarray]], path: Path,
             for a in (ax, axh):
                 a.axvline(t, color="grey", lw=0.8, ls=":")
             ax.text(t, 0.02, f" {name}", fontsize=7, color="grey", rotation=90, va="bottom", ha="right")
-    ax.set_ylabel("share right (1.5 deg, 0.6 m)")
+    ax.set_ylabel(f"share right ({right})")
     ax.set_title(title + "\nmarker area ~ answers in the bin", fontsize=9)
     ax.set_xlim(0, 1)
     ax.set_ylim(-0.02, 1.02)
@@ -256,7 +260,7 @@ def _fit_model(train: list[dict], names: tuple[str, ...], args) -> tuple[dict, n
     """One model on ``names``: lambda by grouped 5-fold CV, the CV predictions, the fit on all
     rows, the thresholds. Rows with a NaN feature (an optional signal absent) are left out.
     Returns (coefficients dict, p_cv, y, the rows used, {"lambda", "cv_logloss"})."""
-    X, y = design(train, names)
+    X, y = design(train, names, _scales(args.preset))
     keep = np.all(np.isfinite(X), axis=1)
     if not keep.all():
         print(f"fit: {int((~keep).sum())} training rows without {', '.join(names)} left out", flush=True)
@@ -276,9 +280,9 @@ def _fit_model(train: list[dict], names: tuple[str, ...], args) -> tuple[dict, n
     w, b, mean, scale = fit_logistic(X, y, lam, signs, balanced)
     thresholds = choose_thresholds(p_cv, y)
     model = {
-        "format": "umereg.trust/1", "preset": "outdoor", "model": "logistic regression on standardised features, L2, coefficient signs bounded (see signs)",
+        "format": "umereg.trust/1", "preset": args.preset, "model": "logistic regression on standardised features, L2, coefficient signs bounded (see signs)",
         "signs": [SIGNS.get(n, 0) for n in names] if signs else None,
-        "label": "RRE <= 1.5 deg and RTE <= 0.6 m (negatives: always wrong)",
+        "label": LABELS[args.preset],
         "prior": "even odds (right and wrong training answers weighted to equal totals)" if balanced else
                  "the training mix's share of right answers",
         "features": list(names), "coef": [float(v) for v in w], "intercept": b,
@@ -288,39 +292,74 @@ def _fit_model(train: list[dict], names: tuple[str, ...], args) -> tuple[dict, n
                                               "leaving <= 1 % of "
                                               "the right ones below it, both on 5-fold (by world) cross-validated "
                                               "training predictions"},
-        "scales": {"max_correspondence": 0.2, "agree_rre_deg": 5.0, "agree_rte_m": 2.0},
+        "scales": dict(vars(_scales(args.preset))),
     }
     return model, p_cv, y, rows, {"lambda": lam, "cv_logloss": {str(k): v for k, v in cv.items()}}
 
 
-def _held_out(tm, rows_dir: Path, thresholds: dict, sets: dict | None = None) -> dict:
+def _held_out(tm, rows_dir: Path, thresholds: dict, sets: dict | None = None, preset: str = "outdoor") -> dict:
     """Metrics of the model ``tm`` on the held-out parts (and their union)."""
     report, ps = {}, {}
+    scales = _scales(preset)
     for part in ("val_synth", "val_real"):
         rows = load_rows([rows_dir / f"{part}.jsonl"])
         if not rows:
             continue
-        pv = np.array([tm.probability(r["signals"], r["passes"]) for r in rows])
+        pv = np.array([tm.probability(r["signals"], r["passes"], scales) for r in rows])
         yv = np.array([1.0 if r["correct"] else 0.0 for r in rows])
         report[part] = _metrics(pv, yv, thresholds, rows)
         ps[part] = (pv, yv)
         if sets is not None:
-            sets[{"val_synth": "held-out synthetic", "val_real": "real KITTI"}[part]] = (pv, yv)
+            sets[{"val_synth": "held-out synthetic", "val_real": REAL_NAME[preset]}[part]] = (pv, yv)
     if len(ps) == 2:
         report["val_all"] = _metrics(np.concatenate([ps["val_synth"][0], ps["val_real"][0]]),
                                      np.concatenate([ps["val_synth"][1], ps["val_real"][1]]), thresholds)
     return report
 
 
+LABELS = {"outdoor": "RRE <= 1.5 deg and RTE <= 0.6 m (negatives: always wrong)",
+          "indoor": "RMSE of the source points under the answer against the ground truth < 0.2 m (3DMatch's "
+                    "registration criterion; negatives: always wrong)"}
+REAL_NAME = {"outdoor": "real KITTI", "indoor": "real 3DMatch"}
+
+
+def _scales(preset: str):
+    """The lengths the features of ``preset``'s registrations are measured in (umereg.trust.Scales)."""
+    from umereg.config import preset as make_preset
+    from umereg.trust import Scales
+
+    return Scales.of(make_preset(preset))
+
+
+def _data_note(preset: str, rows_dir: Path, train_parts: list[str]) -> dict:
+    train = ", ".join(f"{rows_dir}/{p}.jsonl" for p in train_parts)
+    if preset == "indoor":
+        return {"train": train + " (fragment pairs of simulated training scenes < 900, both overlap bands, random "
+                                 "SO(3) turns, cross-scene negatives; indoor preset)",
+                "held_out": f"{rows_dir}/val_synth.jsonl (the held-out indoor lists, scenes >= 1000, from umereg "
+                            f"bench runs, + cross-scene negatives), {rows_dir}/val_real.jsonl (real 3DMatch pairs "
+                            "from a bench run, + mirrored and cross-domain negatives)"}
+    return {"train": train + " (train: raw scans simulated in training worlds < 900, full outdoor pipeline; train_sem: "
+                             f"cached SEM points of {CACHE_DIR}, sem.method=voxel)",
+            "held_out": f"{rows_dir}/val_synth.jsonl (synthetic_v1 kitti/rotkitti/lokitti, worlds >= 1000), "
+                        f"{rows_dir}/val_real.jsonl (real KITTI 00, pairs.txt)"}
+
+
 def fit_command(args) -> dict:
     from umereg.trust import FEATURES, OPTIONAL, TrustModel
+
+    if getattr(args, "preset", None) is None:
+        args.preset = "outdoor"
 
     rows_dir = Path(args.rows)
     train_parts = args.train.split(",")
     train = load_rows([rows_dir / f"{p}.jsonl" for p in train_parts])
     if not train:
         raise SystemExit(f"no training rows under {rows_dir} (run `build --part train` first)")
-    names = tuple(args.features.split(",")) if args.features else tuple(FEATURES)
+    if args.features:
+        names = tuple(args.features.split(","))
+    else:  # indoor registrations have no sensors, hence none of the optional (free-space, tilt) signals
+        names = tuple(FEATURES) if args.preset == "outdoor" else tuple(n for n in FEATURES if n not in OPTIONAL)
     model, p_cv, y, used, fit_info = _fit_model(train, names, args)
     thresholds = {k: model["thresholds"][k] for k in ("ok", "fail")}
     lam = fit_info["lambda"]
@@ -332,12 +371,12 @@ def fit_command(args) -> dict:
         model["fallback"] = {k: v for k, v in fb.items() if k not in ("format", "preset", "model", "label", "prior")}
         fb_th = {k: fb["thresholds"][k] for k in ("ok", "fail")}
         fallback_report = {"features": list(base), **fb_info, "train_cv": _metrics(fb_cv, fb_y, fb_th, fb_used),
-                           **_held_out(TrustModel.from_dict(fb), rows_dir, fb_th)}
+                           **_held_out(TrustModel.from_dict(fb), rows_dir, fb_th, preset=args.preset)}
     TrustModel.from_dict(model)  # validate before writing
     report = {"train_cv": _metrics(p_cv, y, thresholds, used), **fit_info}
     sets = {"train (5-fold CV)": (p_cv, y)}
     tm = TrustModel.from_dict(model)
-    report.update(_held_out(tm, rows_dir, thresholds, sets))
+    report.update(_held_out(tm, rows_dir, thresholds, sets, preset=args.preset))
     if fallback_report is not None:
         report["fallback"] = fallback_report
     counts = {}
@@ -353,11 +392,7 @@ def fit_command(args) -> dict:
     model["provenance"] = {
         "date": _dt.date.today().isoformat(),
         "command": "python -m umereg.training.trust_fit fit " + " ".join(args.argv),
-        "data": {"train": ", ".join(f"{rows_dir}/{p}.jsonl" for p in train_parts) +
-                          " (train: raw scans simulated in training worlds < 900, full outdoor pipeline; train_sem: "
-                          f"cached SEM points of {CACHE_DIR}, sem.method=voxel)",
-                 "held_out": f"{rows_dir}/val_synth.jsonl (synthetic_v1 kitti/rotkitti/lokitti, worlds >= 1000), "
-                             f"{rows_dir}/val_real.jsonl (real KITTI 00, pairs.txt)"},
+        "data": _data_note(args.preset, rows_dir, train_parts),
         "fitted_on": train_parts, "counts": counts, "lambda": lam,
         "train_cv": {k: report["train_cv"][k] for k in ("auroc", "ece10", "n")},
         "held_out": {part: {k: report[part][k] for k in ("auroc", "ece10", "n")} for part in ("val_synth", "val_real")
@@ -370,7 +405,8 @@ def fit_command(args) -> dict:
     (rows_dir / "report.json").write_text(json.dumps(report, indent=1, default=_json_default) + "\n")
     if args.plot:
         reliability_plot(sets, Path(args.plot), f"p_correct reliability (features: {len(names)}, lambda {lam:g})",
-                         thresholds={k: thresholds[k] for k in ("ok", "fail")})
+                         thresholds={k: thresholds[k] for k in ("ok", "fail")},
+                         right="RMSE < 0.2 m" if args.preset == "indoor" else "1.5 deg, 0.6 m")
     return report
 
 
@@ -379,12 +415,14 @@ def evaluate_command(args) -> dict:
     rows of ``--rows`` (e.g. rows rebuilt after a pipeline change): nothing is fitted."""
     from umereg.trust import TrustModel
 
+    if getattr(args, "preset", None) is None:
+        args.preset = "outdoor"
     path = Path(args.model)
     if not path.is_file():
         raise SystemExit(f"no trust model {path}")
     tm = TrustModel.load(path)
     thresholds = {"ok": tm.ok, "fail": tm.fail}
-    held_out = _held_out(tm, Path(args.rows), thresholds)
+    held_out = _held_out(tm, Path(args.rows), thresholds, preset=args.preset)
     if not held_out:
         raise SystemExit(f"no held-out rows (val_synth.jsonl, val_real.jsonl) under {args.rows}")
     report = {"model": str(path), "thresholds": thresholds, **held_out}
@@ -414,14 +452,21 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="python -m umereg.training.trust_fit", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build", help="register pairs and append rows to training/trust/<part>.jsonl")
+    b = sub.add_parser("build", help="register pairs and append rows to training/trust[_indoor]/<part>.jsonl")
+    b.add_argument("--preset", choices=["outdoor", "indoor"], default="outdoor",
+                   help="indoor: depth-fragment rows (umereg.training.trust_indoor)")
     b.add_argument("--part", choices=PARTS, required=True)
-    b.add_argument("--out", default=str(ROWS_DIR))
+    b.add_argument("--out", default=None, help="rows folder (default: training/trust, indoor: training/trust_indoor)")
+    b.add_argument("--scenes", type=int, default=40, help="indoor train: training scenes")
+    b.add_argument("--pairs-per-band", type=int, default=3, help="indoor train: pairs per overlap band and scene")
+    b.add_argument("--from-results", nargs="*", default=[], type=Path,
+                   help="indoor val_synth / val_real: finished umereg bench runs whose rows to import")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--groups", type=int, default=12, help="train: groups of 6 pairs + 4 negatives")
     b.add_argument("--pairs", type=int, default=40, help="val_synth: pairs from the held-out lists")
     b.add_argument("--negatives", type=int, default=4,
-                   help="val_synth: non-overlapping pairs per group of 8 (half far in one sequence, half across)")
+                   help="val_synth: non-overlapping pairs per group of 8 (half far in one sequence, half across); "
+                        "indoor: cross-scene negatives in all")
     b.add_argument("--cpu-budget", type=float, default=0.0, help="stop (between groups) after this many CPU s (0: none)")
     b.add_argument("--weights", default=None,
                    help="learned-coloring checkpoint to register with instead of the packaged one (re-validation)")
@@ -431,12 +476,13 @@ def main(argv: list[str] | None = None) -> int:
     rs.add_argument("--part", default="train,val_synth,val_real", help="comma-separated parts")
     rs.add_argument("--seed", type=int, default=0, help="the seed the rows were built with")
     f = sub.add_parser("fit", help="fit the logistic regression on the rows and report")
-    f.add_argument("--rows", default=str(ROWS_DIR))
+    f.add_argument("--preset", choices=["outdoor", "indoor"], default="outdoor")
+    f.add_argument("--rows", default=None, help="default: training/trust, indoor: training/trust_indoor")
     f.add_argument("--train", default="train", help="comma-separated parts to fit on (train, train_sem)")
-    f.add_argument("--out", default=str(MODEL_OUT))
+    f.add_argument("--out", default=None, help="default: src/umereg/weights/trust_<preset>.json")
     f.add_argument("--features", default=None, help="comma-separated names of umereg.trust.FEATURES (default: all)")
     f.add_argument("--lam", type=float, default=None, help="L2 weight (default: by grouped 5-fold CV)")
-    f.add_argument("--plot", default="docs/img/trust_reliability.png")
+    f.add_argument("--plot", default=None, help="default: docs/img/trust_reliability[_indoor].png")
     f.add_argument("--no-fallback", action="store_true",
                    help="ship no fallback model (without the optional features) for registrations lacking them")
     f.add_argument("--free-signs", action="store_true", help="do not bound the coefficients' signs (SIGNS)")
@@ -444,10 +490,40 @@ def main(argv: list[str] | None = None) -> int:
                    help="weigh every row the same (default: right and wrong answers weigh the same in all, i.e. "
                         "p_correct for even prior odds)")
     ev = sub.add_parser("evaluate", help="the shipped model, unchanged, on held-out rows (nothing fitted)")
-    ev.add_argument("--rows", default=str(ROWS_DIR))
-    ev.add_argument("--model", default=str(MODEL_OUT))
+    ev.add_argument("--preset", choices=["outdoor", "indoor"], default="outdoor")
+    ev.add_argument("--rows", default=None)
+    ev.add_argument("--model", default=None)
     args = ap.parse_args(argv)
     args.argv = argv[1:]
+    indoor = getattr(args, "preset", "outdoor") == "indoor"
+    from umereg.training import trust_indoor
+
+    for attr, outdoor_default, indoor_default in (("rows", ROWS_DIR, trust_indoor.ROWS_DIR),
+                                                  ("out", ROWS_DIR if args.cmd == "build" else MODEL_OUT,
+                                                   trust_indoor.ROWS_DIR if args.cmd == "build" else
+                                                   trust_indoor.MODEL_OUT),
+                                                  ("model", MODEL_OUT, trust_indoor.MODEL_OUT),
+                                                  ("plot", Path("docs/img/trust_reliability.png"),
+                                                   Path("docs/img/trust_reliability_indoor.png"))):
+        if hasattr(args, attr) and getattr(args, attr) is None:
+            setattr(args, attr, str(indoor_default if indoor else outdoor_default))
+    if args.cmd == "build" and indoor:
+        log = lambda msg: print(msg, flush=True)  # noqa: E731
+        budget = _Budget(args.cpu_budget)
+        out = Path(args.out)
+        if args.weights is not None and not Path(args.weights).is_file():
+            ap.error(f"--weights: file not found: {args.weights}")
+        if args.part == "train":
+            trust_indoor.build_train(out, args.scenes, args.pairs_per_band, args.seed, budget, log, weights=args.weights)
+        elif args.part == "val_synth":
+            trust_indoor.build_val_synth(out, args.from_results, args.negatives, args.seed, budget, log,
+                                         weights=args.weights)
+        elif args.part == "val_real":
+            trust_indoor.build_val_real(out, args.from_results, args.seed, budget, log, weights=args.weights)
+        else:
+            ap.error("--preset indoor builds the parts train, val_synth and val_real")
+        log(f"{args.part}: done, {budget.used:.0f} CPU s")
+        return 0
     if args.cmd == "build":
         log = lambda msg: print(msg, flush=True)  # noqa: E731
         budget = _Budget(args.cpu_budget)
