@@ -40,7 +40,7 @@ from typing import Iterable
 
 import numpy as np
 
-from umereg.training.trust_data import Rows, _Budget, _Prepared
+from umereg.training.trust_data import Rows, _Budget, _Prepared, _register
 
 ROWS_DIR = Path("training/trust_indoor")
 MODEL_OUT = Path("src/umereg/weights/trust_indoor.json")
@@ -70,25 +70,16 @@ def registrar(weights: str | Path | None = None):
         return umereg.Registrar(cfg), cfg
 
 
-def _row(reg, src_prep, tgt_prep, src_points: np.ndarray, T_gt: np.ndarray | None, *, part: str, rid: str,
-         kind: str, neg_type: str | None, group: str, meta: dict, cpu_prep: float) -> dict:
-    from umereg.metrics import registration_errors, rmse_against_truth
+def _row(reg, src_prep, tgt_prep, src_points: np.ndarray, T_gt: np.ndarray | None, **row) -> dict:
+    """``umereg.training.trust_data._register``'s row, labelled by the RMSE criterion instead
+    of normal precision (and the RMSE recorded)."""
+    from umereg.metrics import rmse_against_truth
 
-    c0 = time.process_time()
-    res = reg.register(src_prep, tgt_prep)
-    cpu = time.process_time() - c0
-    rre = rte = rmse = None
-    if T_gt is not None:
-        e_r, e_t = registration_errors(res.T_target_source, T_gt)
-        rre, rte = float(e_r), float(e_t)
-        rmse = float(rmse_against_truth(res.T_target_source, T_gt, src_points))
-    correct = kind == "pair" and rmse is not None and rmse < RMSE_MAX
-    return {
-        "part": part, "id": rid, "kind": kind, "neg_type": neg_type, "group": group, "correct": bool(correct),
-        "rre": rre, "rte": rte, "rmse": rmse, "passes": int(res.info["passes"]),
-        "confidence": float(res.confidence), "fitness": float(res.fitness), "signals": res.info["signals"],
-        "meta": meta, "cpu_s": round(cpu + cpu_prep, 3), "T": np.asarray(res.T_target_source).round(6).tolist(),
-    }
+    out = _register(reg, src_prep, tgt_prep, T_gt, **row)
+    rmse = None if T_gt is None else float(rmse_against_truth(np.asarray(out["T"]), T_gt, src_points))
+    out["rmse"] = rmse
+    out["correct"] = row["kind"] == "pair" and rmse is not None and rmse < RMSE_MAX
+    return out
 
 
 def _uniform_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -110,20 +101,13 @@ def training_scenes(cache: Path = SCENE_CACHE) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
-def _load_scene(path: Path) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    with np.load(path) as z:
-        pts = z["points"].astype(np.float64)
-        off = z["offsets"]
-        return ([pts[off[k]:off[k + 1]] for k in range(len(off) - 1)], z["T_world"].astype(np.float64),
-                z["pairs"].astype(np.float64))
-
-
 def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget: _Budget, log,
                 weights: str | Path | None = None, cache: Path = SCENE_CACHE) -> None:
     """Rows of ``n_scenes`` training scenes: ``pairs_per_band`` pairs of each overlap band and
     one cross-scene negative per scene (see the module docstring)."""
     from umereg.errors import InputError
-    from umereg.geometry import invert_T
+    from umereg.geometry import invert_T, make_T
+    from umereg.training.indoor_data import _load_scene
 
     scenes = training_scenes(cache)
     if len(scenes) < 2:
@@ -137,7 +121,8 @@ def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget
         if budget.spent():
             log(f"train: CPU budget spent after {n} scenes")
             break
-        frags, T_world, pairs = _load_scene(path)
+        sd = _load_scene(path, scene)
+        frags, T_world, pairs = sd.points, sd.T_world, sd.pairs
         other_scene, other_path = chosen[(n + 1) % len(chosen)] if len(chosen) > 1 else scenes[(n + 1) % len(scenes)]
         prep = _Prepared(reg)
         rs = np.random.default_rng([seed, scene])
@@ -152,7 +137,7 @@ def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget
                 continue
             R = _uniform_rotation(rs)
             src = frags[j] @ R.T
-            T_gt = invert_T(T_world[i]) @ T_world[j] @ _as_T(R.T)  # rotated source -> fragment i
+            T_gt = invert_T(T_world[i]) @ T_world[j] @ make_T(R.T, np.zeros(3))  # rotated source -> fragment i
             s = prep.get(("src", j, rid), lambda: src, "source")
             t = prep.get(("tgt", i), lambda: frags[i], "target")
             writer.write(_row(reg, s, t, src, T_gt, part="train", rid=rid, kind="pair", neg_type=None,
@@ -161,7 +146,7 @@ def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget
                               cpu_prep=prep.take_cpu()))
         rid = f"scene{scene}-vs-scene{other_scene}/negative"
         if rid not in writer.done and other_scene != scene:
-            other, _, _ = _load_scene(other_path)
+            other = _load_scene(other_path, other_scene).points
             a, b = int(rs.integers(len(frags))), int(rs.integers(len(other)))
             src = frags[a] @ _uniform_rotation(rs).T
             s = prep.get(("neg", a, rid), lambda: src, "source")
@@ -170,12 +155,6 @@ def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget
                               group=f"scene{scene}", meta={"world": scene, "world_tgt": other_scene},
                               cpu_prep=prep.take_cpu()))
         log(f"train: scene {scene} ({n + 1}/{len(chosen)}), {len(writer.done)} rows, {budget.used:.0f} CPU s")
-
-
-def _as_T(R: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    return T
 
 
 def rows_from_results(results: Iterable[Path], part: str) -> list[dict]:
@@ -195,7 +174,7 @@ def rows_from_results(results: Iterable[Path], part: str) -> list[dict]:
                 continue
             r = json.loads(line)
             info = (r.get("extras") or {}).get("info") or {}
-            if r.get("failed") and "signals" not in info or "signals" not in info:
+            if "signals" not in info:  # the pipeline raised on it: nothing to learn from
                 continue
             rmse = r.get("rmse_m")
             meta = r.get("metadata") or {}
