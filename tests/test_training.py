@@ -322,3 +322,66 @@ def test_pairs_are_generated_in_the_order_a_resumed_run_needs_them(tmp_path):
         assert need[:len(first)] == first
     val = PairSource(cfg, 0, "val", 3, background=False)
     assert val.need_order(50) == [0, 1, 2]
+
+
+def test_prefetching_the_next_pair_changes_no_step(tmp_path):
+    # re-augmented pairs differ from step to step; with and without prefetching the run gets
+    # bitwise the same ones, so its losses agree (to the float32 reduction noise that two
+    # runs without prefetching show too, ~1e-7 relative)
+    from umereg.training.data import PairSource
+    from umereg.training.train import _Prefetcher
+
+    cfg = _config(tmp_path, steps=3, **{"data.reaugment": True})
+    direct = PairSource(cfg.data, cfg.seed, "train", background=False, log=_quiet)
+    pf = _Prefetcher(PairSource(cfg.data, cfg.seed, "train", background=False, log=_quiet), enabled=True)
+    for i in range(4):
+        a, b = direct.for_step(i), pf.get(i)
+        assert a.key == b.key and np.array_equal(a.src, b.src) and np.array_equal(a.tgt, b.tgt)
+        assert np.array_equal(a.T, b.T)
+    pf.close()
+    logs = {}
+    for on in (True, False):
+        out = tmp_path / f"run_{on}"
+        Trainer(cfg.model_copy(update={"prefetch": on}), out, progress=False, log_fn=_quiet).run()
+        logs[on] = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["pair"] for r in logs[True]] == [r["pair"] for r in logs[False]]
+    assert len({r["pair"] for r in logs[True]}) == 3  # three different (re-augmented) pairs
+    for key in ("total", "pw", "ume", "reg"):
+        assert [r[key] for r in logs[True]] == pytest.approx([r[key] for r in logs[False]], rel=1e-5), key
+
+
+def test_prefetcher_makes_one_pair_at_a_time_and_raises_at_its_own_step():
+    import threading
+    import time
+
+    from umereg.training.train import _Prefetcher
+
+    class Source:
+        def __init__(self):
+            self.busy, self.calls, self.overlap = 0, [], False
+            self.lock = threading.Lock()
+
+        def for_step(self, index):
+            with self.lock:
+                self.busy += 1
+                self.overlap |= self.busy > 1
+            time.sleep(0.02)
+            self.calls.append(index)
+            with self.lock:
+                self.busy -= 1
+            if index == 4:
+                raise ValueError("pair 4 is broken")
+            return f"pair {index}"
+
+    src = Source()
+    pf = _Prefetcher(src, enabled=True)
+    assert [pf.get(i) for i in (0, 1, 2)] == ["pair 0", "pair 1", "pair 2"]
+    assert pf.get(7) == "pair 7"  # out of order (a resumed or skipped step): made on demand
+    with pytest.raises(ValueError, match="pair 4"):
+        pf.get(4)
+    assert pf.get(5) == "pair 5"
+    pf.close()
+    assert not src.overlap
+    assert src.calls[:4] == [0, 1, 2, 3]  # 3 was prefetched before 7 was asked for
+    off = _Prefetcher(Source(), enabled=False)
+    assert off.get(3) == "pair 3" and off.pending is None

@@ -197,6 +197,9 @@ class TrainConfig(_Section):
     checkpoint_every: int = Field(25, ge=1)
     log_every: int = Field(1, ge=1)
     threads: int = Field(2, ge=1, description="torch.set_num_threads on CPU")
+    prefetch: bool = Field(
+        True, description="make the next step's pair (cache read, re-augmentation, SEM) in a background thread while "
+                          "the current step runs; the same pairs as without it")
     bf16: Literal["auto", "on", "off"] = Field("off", description="bf16 autocast of the network ('auto': if umereg.nn.bf16_supported)")
     device: str = Field("auto", description="'auto' (cuda when available), 'cpu', 'cuda', 'cuda:1', ...")
     init_weights: str | None = Field(None, description="start from these weights (umereg.nn weights file)")

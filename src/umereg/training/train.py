@@ -149,6 +149,60 @@ class _Log:
         os.replace(tmp, self.path)
 
 
+_NOTHING = object()  # no prefetched pair
+
+
+class _Prefetcher:
+    """The pairs of consecutive steps, the next one made in a background thread while the
+    current step trains (``TrainConfig.prefetch``).
+
+    A step's pair is a function of its index alone (:meth:`PairSource.for_step`), so the run
+    sees the same pairs as without prefetching. At most one pair is made at a time: the
+    main thread waits for a running fetch before it makes another pair itself, so the
+    ``PairSource`` is never used by two threads at once. The fetch runs numba with one
+    thread (its SEM kernels release the GIL) beside the network's torch threads. Measured
+    on the indoor run (2 cores): a pair takes 0.03-0.3 s of a ~0.9 s step (docs/training.md)."""
+
+    def __init__(self, data, enabled: bool):
+        self.data = data
+        self.pool = None
+        if enabled:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(1, thread_name_prefix="umereg-prefetch")
+        self.pending: tuple[int, Any] | None = None  # (index, future)
+
+    @staticmethod
+    def _fetch(data, index: int):
+        import numba
+
+        numba.set_num_threads(1)  # this thread's parallel regions only
+        return data.for_step(index)
+
+    def get(self, index: int):
+        """The pair of ``index`` (PairSource.for_step), then start making ``index + 1``'s."""
+        if self.pool is None:
+            return self.data.for_step(index)
+        pair = _NOTHING
+        if self.pending is not None:
+            i, fut = self.pending
+            self.pending = None
+            if i == index:
+                pair = fut.result()  # its exception, if any, surfaces at its own step
+            else:  # another index (resume, skipped steps): let it finish, then make ours
+                with contextlib.suppress(Exception):
+                    fut.result()
+        if pair is _NOTHING:
+            pair = self.data.for_step(index)
+        self.pending = (index + 1, self.pool.submit(self._fetch, self.data, index + 1))
+        return pair
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool, self.pending = None, None
+
+
 class Trainer:
     """Holds model, optimiser and data of one run; ``run()`` trains to ``cfg.steps``."""
 
@@ -195,6 +249,7 @@ class Trainer:
         cfg.save(self.out / "config.json")
         self.data = PairSource(cfg.data, cfg.seed, "train", background=background, log=self._print,
                                start_step=self.step * cfg.grad_accum)
+        self.pairs = _Prefetcher(self.data, cfg.prefetch)
         self.val = None
         if cfg.validation.every and cfg.validation.n_pairs:
             self.val = PairSource(cfg.data, cfg.seed, "val", cfg.validation.n_pairs, background=background,
@@ -348,7 +403,7 @@ class Trainer:
         acc: dict[str, float] = {}
         used, names, n_src, n_tgt = 0, [], 0, 0
         for k in range(cfg.grad_accum):
-            pair = self.data.for_step(self.step * cfg.grad_accum + k)
+            pair = self.pairs.get(self.step * cfg.grad_accum + k)
             if pair is None or len(pair.src) < 10 or len(pair.tgt) < 10:
                 continue
             f_s, f_t = _features(self.model, [pair.src, pair.tgt], cfg.data.voxel_size, self.device, self.bf16)
@@ -475,6 +530,7 @@ class Trainer:
             self._checkpoint()
             with contextlib.suppress(Exception):
                 plot_curves(self.log.read(), self.out / "training_curves.png", labels=self._curve_labels())
+            self.pairs.close()
             self.data.close()
             if self.val is not None:
                 self.val.close()

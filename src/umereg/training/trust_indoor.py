@@ -133,9 +133,9 @@ def build_train(out: Path, n_scenes: int, pairs_per_band: int, seed: int, budget
                 jobs.append((band, int(i), int(j), float(ov)))
         for band, i, j, ov in jobs:
             rid = f"scene{scene}/{j}-{i}/{band}"
+            R = _uniform_rotation(rs)  # drawn for a done row too: a resumed build turns the rest as one run would
             if rid in writer.done:
                 continue
-            R = _uniform_rotation(rs)
             src = frags[j] @ R.T
             T_gt = invert_T(T_world[i]) @ T_world[j] @ make_T(R.T, np.zeros(3))  # rotated source -> fragment i
             s = prep.get(("src", j, rid), lambda: src, "source")
