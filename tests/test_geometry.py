@@ -72,6 +72,39 @@ def test_radius_neighbours_capped_random_subset_is_seeded():
     assert np.linalg.norm(p[a[0]], axis=1).max() > 0.8
 
 
+def test_radius_neighbours_grouped_queries_match_one_query_at_a_time():
+    # queries are searched in groups of one cell; each must get what it gets alone (its own
+    # seeded subset via index_offset), for capped and uncapped lists, queries sharing cells,
+    # far outside the points, and the uncapped lists in the same order
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-2, 2, size=(4000, 3))
+    q = np.concatenate([rng.uniform(-2.5, 2.5, size=(300, 3)), np.full((20, 3), 0.1) + rng.normal(0, 0.01, (20, 3)),
+                        rng.uniform(20, 30, size=(5, 3))])
+    for max_nn in (10_000, 20):
+        idx, cnt = radius_neighbours(p, q, 0.5, max_nn=max_nn, seed=11)
+        for i in range(len(q)):
+            one, c1 = radius_neighbours(p, q[i:i + 1], 0.5, max_nn=max_nn, seed=11, index_offset=i)
+            assert cnt[i] == c1[0]
+            np.testing.assert_array_equal(idx[i], one[0])
+        assert (cnt[-5:] == 0).all() and (cnt[:300] > 0).any()
+        if max_nn == 20:
+            assert (cnt == 20).sum() > 100  # the cap was exercised
+    # the capped subset is the max_nn smallest hash(seed, query, point): the rule itself
+    from umereg.geometry import _mix64
+
+    idx, cnt = radius_neighbours(p, q[:50], 0.5, max_nn=20, seed=11)
+    capped = 0
+    for i in range(50):
+        inside = np.flatnonzero(np.linalg.norm(p - q[i], axis=1) <= 0.5)
+        if len(inside) <= 20:
+            continue
+        capped += 1
+        base = _mix64(np.uint64(11) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(i))
+        h = np.array([_mix64(base ^ np.uint64(j)) for j in inside], dtype=np.uint64)
+        np.testing.assert_array_equal(np.sort(idx[i, :20]), np.sort(inside[np.argsort(h, kind="stable")[:20]]))
+    assert capped > 10
+
+
 def test_kdtree_knn():
     rng = np.random.default_rng(5)
     p = rng.normal(size=(500, 3))

@@ -333,16 +333,47 @@ def _build_cell_index(cells: np.ndarray):
     return keys, start, count, order
 
 
+@nb.njit(cache=True, inline="always")
+def _kth_smallest(a, n, k):
+    # in place: a[:n] is permuted; returns the k-th smallest (0-based) of a[:n] (Hoare's selection)
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                t = a[i]
+                a[i] = a[j]
+                a[j] = t
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return a[k]
+    return a[k]
+
+
 @nb.njit(cache=True, parallel=True)
-def _radius_search(points, queries, radius, max_nn, seed, qi_offset, lo, dims, keys, start, count, order, out_idx,
-                   out_cnt):
+def _radius_search(points, queries, radius, max_nn, seed, qi_offset, dims, keys, start, count, order,
+                   qcell, gstart, qorder, out_idx, out_cnt):
+    # one group of queries per cell (qorder[gstart[g]:gstart[g + 1]], all in cell qcell): the
+    # points of the 27 cells around it are gathered once, in a fixed cell order, and each query
+    # of the group filters that list - ~35 % faster than a cell lookup per query (docs/timings.md),
+    # with the same neighbours in the same order
     r2 = radius * radius
-    nq = queries.shape[0]
-    for qi in nb.prange(nq):
-        qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
-        cx = np.int64(np.floor(qx / radius)) - lo[0]
-        cy = np.int64(np.floor(qy / radius)) - lo[1]
-        cz = np.int64(np.floor(qz / radius)) - lo[2]
+    ng = gstart.shape[0] - 1
+    for g in nb.prange(ng):
+        q0 = qorder[gstart[g]]
+        cx, cy, cz = qcell[q0, 0], qcell[q0, 1], qcell[q0, 2]
         # pass 1: count candidate points in the 27 cells
         total = 0
         for dx in range(-1, 2):
@@ -361,7 +392,9 @@ def _radius_search(points, queries, radius, max_nn, seed, qi_offset, lo, dims, k
                     j = np.searchsorted(keys, key)
                     if j < keys.shape[0] and keys[j] == key:
                         total += count[j]
-        buf = np.empty(total, np.int64)
+        if total == 0:
+            continue
+        cand = np.empty(total, np.int64)
         m = 0
         for dx in range(-1, 2):
             x = cx + dx
@@ -379,32 +412,49 @@ def _radius_search(points, queries, radius, max_nn, seed, qi_offset, lo, dims, k
                     j = np.searchsorted(keys, key)
                     if j < keys.shape[0] and keys[j] == key:
                         for s in range(start[j], start[j] + count[j]):
-                            p = order[s]
-                            ddx = points[p, 0] - qx
-                            ddy = points[p, 1] - qy
-                            ddz = points[p, 2] - qz
-                            if ddx * ddx + ddy * ddy + ddz * ddz <= r2:
-                                buf[m] = p
-                                m += 1
-        if m <= max_nn:
-            # cells are visited in a fixed order, so the output order is deterministic
-            for s in range(m):
-                out_idx[qi, s] = buf[s]
-            out_cnt[qi] = m
-        else:
-            # deterministic random subset: keep the max_nn smallest hash(seed, query, point),
-            # found by one O(m) partition instead of a sort
-            hk = np.empty(m, np.uint64)
-            base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi + qi_offset))
-            for s in range(m):
-                hk[s] = _mix64(base ^ np.uint64(buf[s]))
-            threshold = np.partition(hk.copy(), max_nn - 1)[max_nn - 1]
-            c = 0
-            for s in range(m):
-                if hk[s] <= threshold and c < max_nn:
-                    out_idx[qi, c] = buf[s]
-                    c += 1
-            out_cnt[qi] = c
+                            cand[m] = order[s]
+                            m += 1
+        cx_ = np.empty(total)  # the candidates' coordinates, contiguous for the group's queries
+        cy_ = np.empty(total)
+        cz_ = np.empty(total)
+        for s in range(total):
+            p = cand[s]
+            cx_[s] = points[p, 0]
+            cy_[s] = points[p, 1]
+            cz_[s] = points[p, 2]
+        buf = np.empty(total, np.int64)
+        hk = np.empty(total, np.uint64)
+        scratch = np.empty(total, np.uint64)
+        for a in range(gstart[g], gstart[g + 1]):
+            qi = qorder[a]
+            qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
+            n = 0
+            for s in range(total):
+                ddx = cx_[s] - qx
+                ddy = cy_[s] - qy
+                ddz = cz_[s] - qz
+                if ddx * ddx + ddy * ddy + ddz * ddz <= r2:
+                    buf[n] = cand[s]
+                    n += 1
+            if n <= max_nn:
+                # cells are visited in a fixed order, so the output order is deterministic
+                for s in range(n):
+                    out_idx[qi, s] = buf[s]
+                out_cnt[qi] = n
+            else:
+                # deterministic random subset: keep the max_nn smallest hash(seed, query, point),
+                # found by one O(n) selection instead of a sort
+                base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi + qi_offset))
+                for s in range(n):
+                    hk[s] = _mix64(base ^ np.uint64(buf[s]))
+                scratch[:n] = hk[:n]
+                threshold = _kth_smallest(scratch, n, max_nn - 1)
+                c = 0
+                for s in range(n):
+                    if hk[s] <= threshold and c < max_nn:
+                        out_idx[qi, c] = buf[s]
+                        c += 1
+                out_cnt[qi] = c
 
 
 def radius_neighbours(
@@ -440,6 +490,19 @@ def radius_neighbours(
     dims = cell.max(axis=0) + 1
     flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     keys, start, count, order = _build_cell_index(flat)
+    # queries grouped by their cell: the 27 cells around it are gathered once per group
+    qcell = np.floor(queries / radius).astype(np.int64) - lo
+    near = np.all((qcell >= -1) & (qcell <= dims), axis=1)  # other queries have no point cell beside theirs
+    sel = np.flatnonzero(near)
+    grid = dims + 2
+    shifted = qcell[sel] + 1
+    qkey = (shifted[:, 0] * grid[1] + shifted[:, 1]) * grid[2] + shifted[:, 2]
+    by_cell = np.argsort(qkey, kind="stable")
+    qorder = np.ascontiguousarray(sel[by_cell])
+    sorted_keys = qkey[by_cell]
+    gstart = np.zeros(1, np.int64)
+    if len(sorted_keys):
+        gstart = np.concatenate([[0], np.flatnonzero(np.diff(sorted_keys)) + 1, [len(sorted_keys)]]).astype(np.int64)
     _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF, int(index_offset),
-                   lo, dims, keys, start, count, order, out_idx, out_cnt)
+                   dims, keys, start, count, order, qcell, gstart, qorder, out_idx, out_cnt)
     return out_idx, out_cnt
