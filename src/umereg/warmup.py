@@ -12,7 +12,10 @@ instead of in the user's first registration:
   UME descriptors, PC-FCHT selection, ICP);
 * the same scans shuffled (beams by elevation clustering) with the geometric coloring;
 * an unorganised cloud of sampled surfaces (no beams: the ``mls`` SEM) with the
-  ``outdoor``, ``indoor`` and ``object`` presets.
+  ``outdoor``, ``indoor`` and ``object`` presets;
+* two depth fragments of a simulated room (the indoor simulator's walk planner, ray
+  casting and TSDF kernels, which ``umereg make-benchmark --dataset indoor`` and indoor
+  training use).
 
 The inputs go through the public API as float64 / float32 arrays, the same types the
 file readers produce, so the compiled signatures are the ones a real run asks for. A
@@ -290,6 +293,13 @@ def warmup(*, log: Callable[[str], None] | None = print, full: bool = True, forc
         step(f"register an unorganised cloud, {name} preset, geometric coloring (mls SEM)",
              lambda a=a, b=b, name=name: umereg.register(a, b, preset=name, **geometric, **small))
     if full:
+        from umereg.sim import indoor
+
+        def room_pair():
+            sf = indoor.make_scene_fragments(0, 2, frames_per_fragment=3, min_views=1)
+            return indoor.fragment_pairs(sf, min_overlap=0.0)
+
+        step("simulate two depth fragments (room, hand-held walk, ray casting, TSDF fusion, overlap)", room_pair)
         try:
             step("kernels only big inputs reach (MLS map growth)", _rare_kernels)
         except Exception as exc:  # a renamed / re-typed internal: it compiles on first use instead
