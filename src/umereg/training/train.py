@@ -280,7 +280,7 @@ class Trainer:
 
     def _write_state(self, payload: dict[str, Any]) -> None:
         """The committed copy of the run: state.pt (compact, overwritten in place), fp16
-        weights, the thinned log and the curves."""
+        weights and the thinned log."""
         import shutil
 
         from umereg.nn import save_weights
@@ -518,6 +518,7 @@ class Trainer:
                             self._save_best(vrec)
                     if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or did_val:
                         self._checkpoint()
+                    if did_val:  # the curves with each validation (~0.9 s a plot: not at every checkpoint)
                         with contextlib.suppress(Exception):
                             plot_curves(self.log.read(), self.out / "training_curves.png", labels=self._curve_labels())
                     if cfg.max_wall_s and time.time() - self._t_session > cfg.max_wall_s:
