@@ -200,3 +200,24 @@ def test_the_third_pass_reuses_the_second_and_gives_what_a_fresh_pass_gives(scen
     assert third["chosen"].best == fresh["chosen"].best
     np.testing.assert_array_equal(third["chosen"].refined, fresh["chosen"].refined)
     np.testing.assert_allclose(third["chosen"].scores, fresh["chosen"].scores, rtol=1e-12, atol=1e-15)
+
+
+def test_selection_can_score_with_the_geometric_features_of_any_coloring(scene):
+    # selection.features = "geometric": the hypotheses come from the coloring (here the
+    # oracle), the PC-FCHT sides correlate the geometric coloring's features of the same points
+    src, tgt, T_gt, reg = scene
+    hybrid = Registrar(reg.config.with_overrides(**{"selection.features": "geometric"}), coloring=reg.colorings)
+    geometric = Registrar(reg.config.with_overrides(**{"coloring.kind": "geometric"}))
+    a, o = hybrid.prepare(src, role="source"), reg.prepare(src, role="source")
+    g = geometric.prepare(src, role="source")
+    np.testing.assert_array_equal(a.features, o.features)  # matching still uses the coloring
+    np.testing.assert_array_equal(a.selection_source().features, g.selection_source().features)
+    assert a.selection_source().features.shape != o.selection_source().features.shape or not np.array_equal(
+        a.selection_source().features, o.selection_source().features)
+    assert a.with_keypoints(500).selection_features() is a.selection_features()  # computed once, shared
+    np.testing.assert_array_equal(o.selection_features(), o.features)
+    r = hybrid.register(a, hybrid.prepare(tgt, role="target"))
+    rre, rte = registration_errors(r.T_target_source, T_gt)
+    assert rre <= 1.5 and rte <= 0.6
+    with pytest.raises(InputError, match="other settings"):
+        reg.register(a, reg.prepare(tgt, role="target"))

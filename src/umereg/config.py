@@ -147,6 +147,11 @@ class SelectionConfig(_Section):
     first_pass_fine_points: int = Field(2500, gt=0, description="fine_points of the first pass")
     first_pass_n_points: int = Field(
         3000, gt=0, description="n_points of the first pass (its own, smaller, per-cloud preparation)")
+    features: Literal["coloring", "geometric"] = Field(
+        "coloring", description="what the scorer correlates: the coloring's features (the reference), or the "
+                                "geometric coloring's (coloring.geometric_scales) of the same SEM points whatever the "
+                                "coloring - the learned indoor network's hypotheses scored by the geometric features "
+                                "registered more pairs than by its own (docs/simulator_indoor.md)")
     refine_top: int = Field(10, gt=0, description="hypotheses rescored exactly with all n_points")
     agree_rre_deg: float = Field(5.0, gt=0, description="hypotheses within this and agree_rte_m of the winner agree")
     agree_rte_m: float = Field(2.0, gt=0)

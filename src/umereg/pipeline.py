@@ -46,6 +46,7 @@ import numpy as np
 from umereg.sem import equalize
 from umereg.coloring.base import Coloring
 from umereg.coloring.factory import make_coloring
+from umereg.coloring.geometric import GeometricColoring
 from umereg.config import RegistrationConfig
 from umereg.errors import DegenerateInputError, InputError
 from umereg.estimation import rtume
@@ -183,7 +184,9 @@ class PreparedCloud:
         self.keypoint_rank = np.zeros(0, np.int64)  # position of each (valid) keypoint in the draw
         self.descriptors = np.zeros((0, features.shape[1], 4))
         self.projections = np.zeros((0, features.shape[1] * (features.shape[1] + 1) // 2), np.float32)
-        self._selection: dict[tuple[str, int], SelectionSource | SelectionTarget] = {}
+        # PC-FCHT sides by (role, point count), built on first use; with selection.features
+        # "geometric", also the geometric features they correlate, under ("features", 0)
+        self._selection: dict[tuple[str, int], Any] = {}
         self._lock = threading.RLock()
 
     def __getstate__(self) -> dict:
@@ -262,8 +265,22 @@ class PreparedCloud:
             if side is None:
                 rng = np.random.default_rng([self.config.seed, tag])
                 cfg = sel if n == sel.n_points else sel.model_copy(update={"n_points": n})
-                side = self._selection[(role, n)] = prepare(self.points, self.features, cfg, rng)
+                side = self._selection[(role, n)] = prepare(self.points, self.selection_features(), cfg, rng)
             return side
+
+    def selection_features(self) -> np.ndarray:
+        """The features the PC-FCHT scorer correlates (``selection.features``): the coloring's,
+        or the geometric coloring's of the same SEM points (computed on first use, shared
+        with every with_keypoints view)."""
+        cfg = self.config
+        if cfg.selection.features == "coloring" or self.coloring == GeometricColoring.name:
+            return self.features
+        with self._lock:
+            feats = self._selection.get(("features", 0))
+            if feats is None:  # (its time counts in the selection stage of the pair that asks first)
+                feats = GeometricColoring(cfg.coloring.geometric_scales, seed=cfg.seed)(self.points)
+                self._selection[("features", 0)] = feats
+            return feats
 
 
 # stream tags of the per-cloud and per-pair random generators (all derived from config.seed)
@@ -700,7 +717,7 @@ def _preparation_fields(cfg: RegistrationConfig) -> dict[str, Any]:
         "seed": cfg.seed, "min_points": cfg.min_points, "sem": cfg.sem, "coloring": cfg.coloring,
         "descriptor": cfg.descriptor, "refinement.voxel_size": cfg.refinement.voxel_size,
         "selection.prepare": (sel.source_voxel, sel.target_voxel, sel.field_cell, sel.n_points, sel.k, sel.sigma,
-                              sel.variation_k),
+                              sel.variation_k, sel.features),
     }
 
 
