@@ -99,7 +99,8 @@ def test_radius_neighbours_grouped_queries_match_one_query_at_a_time():
         if len(inside) <= 20:
             continue
         capped += 1
-        base = _mix64(np.uint64(11) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(i))
+        with np.errstate(over="ignore"):  # the seed's multiply wraps around, as in the kernel
+            base = _mix64(np.uint64(11) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(i))
         h = np.array([_mix64(base ^ np.uint64(j)) for j in inside], dtype=np.uint64)
         np.testing.assert_array_equal(np.sort(idx[i, :20]), np.sort(inside[np.argsort(h, kind="stable")[:20]]))
     assert capped > 10
