@@ -374,7 +374,9 @@ def _radius_search(points, queries, radius, max_nn, seed, qi_offset, dims, keys,
     for g in nb.prange(ng):
         q0 = qorder[gstart[g]]
         cx, cy, cz = qcell[q0, 0], qcell[q0, 1], qcell[q0, 2]
-        # pass 1: count candidate points in the 27 cells
+        # the occupied cells among the 27 around it, in a fixed order, and their point count
+        slots = np.empty(27, np.int64)
+        n_slots = 0
         total = 0
         for dx in range(-1, 2):
             x = cx + dx
@@ -391,29 +393,18 @@ def _radius_search(points, queries, radius, max_nn, seed, qi_offset, dims, keys,
                     key = (x * dims[1] + y) * dims[2] + z
                     j = np.searchsorted(keys, key)
                     if j < keys.shape[0] and keys[j] == key:
+                        slots[n_slots] = j
+                        n_slots += 1
                         total += count[j]
         if total == 0:
             continue
         cand = np.empty(total, np.int64)
         m = 0
-        for dx in range(-1, 2):
-            x = cx + dx
-            if x < 0 or x >= dims[0]:
-                continue
-            for dy in range(-1, 2):
-                y = cy + dy
-                if y < 0 or y >= dims[1]:
-                    continue
-                for dz in range(-1, 2):
-                    z = cz + dz
-                    if z < 0 or z >= dims[2]:
-                        continue
-                    key = (x * dims[1] + y) * dims[2] + z
-                    j = np.searchsorted(keys, key)
-                    if j < keys.shape[0] and keys[j] == key:
-                        for s in range(start[j], start[j] + count[j]):
-                            cand[m] = order[s]
-                            m += 1
+        for u in range(n_slots):
+            j = slots[u]
+            for s in range(start[j], start[j] + count[j]):
+                cand[m] = order[s]
+                m += 1
         cx_ = np.empty(total)  # the candidates' coordinates, contiguous for the group's queries
         cy_ = np.empty(total)
         cz_ = np.empty(total)
