@@ -1,6 +1,7 @@
 """SE(3) helpers, voxel grid and radius neighbourhoods."""
 
 import numpy as np
+import pytest
 
 from umereg.geometry import (
     KDTree, invert_T, make_T, project_to_SO3, radius_neighbours, random_rotation, rotation_angle_deg,
@@ -104,6 +105,37 @@ def test_radius_neighbours_grouped_queries_match_one_query_at_a_time():
         h = np.array([_mix64(base ^ np.uint64(j)) for j in inside], dtype=np.uint64)
         np.testing.assert_array_equal(np.sort(idx[i, :20]), np.sort(inside[np.argsort(h, kind="stable")[:20]]))
     assert capped > 10
+
+
+def test_radius_neighbours_rows_searched_alone_get_the_whole_searchs_subsets():
+    # an array index_offset: some rows of a query set, searched alone, get the same (capped,
+    # seeded) neighbours as in the search of all of them; what the geometric coloring's
+    # features at a subset of points rely on
+    rng = np.random.default_rng(8)
+    p = rng.uniform(-2, 2, size=(4000, 3))
+    q = rng.uniform(-2, 2, size=(400, 3))
+    idx, cnt = radius_neighbours(p, q, 0.6, max_nn=25, seed=3)
+    assert (cnt == 25).sum() > 100
+    rows = rng.choice(len(q), 60, replace=False)
+    sub, csub = radius_neighbours(p, q[rows], 0.6, max_nn=25, seed=3, index_offset=rows)
+    np.testing.assert_array_equal(sub, idx[rows])
+    np.testing.assert_array_equal(csub, cnt[rows])
+    plain, _ = radius_neighbours(p, q[rows], 0.6, max_nn=25, seed=3)
+    assert not np.array_equal(plain, idx[rows])  # without the ids the subsets are drawn as rows 0..59
+    with pytest.raises(ValueError, match="ids for"):
+        radius_neighbours(p, q[rows], 0.6, max_nn=25, seed=3, index_offset=rows[:5])
+
+
+def test_geometric_coloring_at_some_points_equals_those_rows():
+    from umereg.coloring import GeometricColoring
+
+    rng = np.random.default_rng(9)
+    u, v = rng.uniform(0, 3, (2, 6000))
+    p = np.stack([u, v, 0.2 * np.sin(2 * u) + 0.01 * rng.normal(size=u.size)], axis=1)
+    col = GeometricColoring((0.1, 0.25, 0.5), seed=4)
+    full = col(p)
+    at = rng.choice(len(p), 500, replace=False)
+    np.testing.assert_array_equal(col(p, at=at), full[at])
 
 
 def test_kdtree_knn():

@@ -47,7 +47,7 @@ def test_geometric_coloring_registers_synthetic_pair():
     assert result.info["coloring"] == "geometric"
 
 
-def test_default_coloring_is_the_shipped_network_for_outdoor():
+def test_default_coloring_is_the_shipped_network_for_outdoor_and_indoor():
     from umereg.coloring import GeometricColoring
     from umereg.coloring.learned import LearnedColoring
     from umereg.coloring.factory import GeometricFallbackWarning, make_coloring, packaged_weights
@@ -56,10 +56,13 @@ def test_default_coloring_is_the_shipped_network_for_outdoor():
     assert packaged_weights("outdoor") is not None, "src/umereg/weights/outdoor.pt must ship"
     coloring = make_coloring(preset("outdoor").coloring, "outdoor")
     assert isinstance(coloring, LearnedColoring)
+    assert packaged_weights("indoor") is not None, "src/umereg/weights/indoor.pt must ship"
+    indoor = make_coloring(preset("indoor").coloring, "indoor")
+    assert isinstance(indoor, LearnedColoring) and indoor.voxel_size == pytest.approx(0.025)
     # presets without shipped weights fall back to the geometric coloring, with a warning
-    assert packaged_weights("indoor") is None
-    with pytest.warns(GeometricFallbackWarning, match="indoor"):
-        fallback = make_coloring(preset("indoor").coloring, "indoor")
+    assert packaged_weights("object") is None
+    with pytest.warns(GeometricFallbackWarning, match="object"):
+        fallback = make_coloring(preset("object").coloring, "object")
     assert isinstance(fallback, GeometricColoring)
 
 

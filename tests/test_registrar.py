@@ -214,7 +214,8 @@ def test_selection_can_score_with_the_geometric_features_of_any_coloring(scene):
     np.testing.assert_array_equal(a.selection_source().features, g.selection_source().features)
     assert a.selection_source().features.shape != o.selection_source().features.shape or not np.array_equal(
         a.selection_source().features, o.selection_source().features)
-    assert a.with_keypoints(500).selection_features() is a.selection_features()  # computed once, shared
+    assert a.with_keypoints(500).selection_source() is a.selection_source()  # built once, shared by views
+    assert callable(a.selection_features())  # only the side's rows are computed
     np.testing.assert_array_equal(o.selection_features(), o.features)
     r = hybrid.register(a, hybrid.prepare(tgt, role="target"))
     rre, rte = registration_errors(r.T_target_source, T_gt)

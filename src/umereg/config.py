@@ -8,7 +8,10 @@ is in metres. Presets:
   selection voxels 0.6 / 0.3 m, ICP 0.2 m at 0.3 m.
 * ``indoor`` — depth fragments (3DMatch-like rooms). rho = 2.5 cm is the reference's
   3DMatch voxel; every other length is the outdoor one scaled by rho / 0.3 m (= 1/12), so
-  the neighbourhood holds the same number of voxels across (R 0.42 m, sigma 0.125 m).
+  the neighbourhood holds the same number of voxels across (sigma 0.125 m), except the
+  descriptor radius R = 0.3 m, the paper's indoor R that the shipped indoor network is
+  trained with. The learned coloring's hypotheses are scored by the geometric features
+  (``selection.features``).
   Fragments hold fewer voxels, so 5000 keypoints, and 5000 hypotheses as the reference
   uses for low-overlap sets. Refinement by GICP, and unsure answers re-ranked after a wide
   ICP without the free-space test (``verification.without_sensors``): fused fragments have
@@ -321,7 +324,11 @@ def preset(name: str) -> RegistrationConfig:
                # fused fragments: GICP holds walls and floors that point-to-point ICP slides along, and
                # unsure answers are re-ranked after a wide ICP without the free-space test
                # (docs/simulator_indoor.md, "Refinement and re-ranking")
-               "refinement.method": "gicp", "verification.without_sensors": True},
+               "refinement.method": "gicp", "verification.without_sensors": True,
+               # the shipped indoor network (weights/indoor.pt) is trained with the paper's indoor R = 0.3 m,
+               # and its hypotheses are selected best by the geometric features of the same points: 97 / 107
+               # and 10 / 37 held-out pairs against its own features' 91 and 3 (docs/model_card_indoor.md)
+               "descriptor.radius": 0.3, "selection.features": "geometric"},
         )
     if name == "object":
         return _scaled(

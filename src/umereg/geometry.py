@@ -363,7 +363,7 @@ def _kth_smallest(a, n, k):
 
 
 @nb.njit(cache=True, parallel=True)
-def _radius_search(points, queries, radius, max_nn, seed, qi_offset, dims, keys, start, count, order,
+def _radius_search(points, queries, radius, max_nn, seed, query_ids, dims, keys, start, count, order,
                    qcell, gstart, qorder, out_idx, out_cnt):
     # one group of queries per cell (qorder[gstart[g]:gstart[g + 1]], all in cell qcell): the
     # points of the 27 cells around it are gathered once, in a fixed cell order, and each query
@@ -435,7 +435,7 @@ def _radius_search(points, queries, radius, max_nn, seed, qi_offset, dims, keys,
             else:
                 # deterministic random subset: keep the max_nn smallest hash(seed, query, point),
                 # found by one O(n) selection instead of a sort
-                base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(qi + qi_offset))
+                base = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(query_ids[qi]))
                 for s in range(n):
                     hk[s] = _mix64(base ^ np.uint64(buf[s]))
                 scratch[:n] = hk[:n]
@@ -454,7 +454,7 @@ def radius_neighbours(
     radius: float,
     max_nn: int,
     seed: int = 0,
-    index_offset: int = 0,
+    index_offset: int | np.ndarray = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """All points within ``radius`` of each query, capped at ``max_nn`` per query.
 
@@ -462,7 +462,8 @@ def radius_neighbours(
     ``max_nn`` is kept (the reference's random subset), deterministic for ``seed`` and
     independent of thread count. The subset of query ``i`` is drawn as that of query
     ``i + index_offset``, so queries searched in several calls get the subsets one call
-    would give.
+    would give; an array ``index_offset`` (one int per query) draws query ``i``'s as that
+    of query ``index_offset[i]`` (some rows of a larger query set, searched alone).
 
     Returns ``(index (Q, max_nn) int64, padded with -1; count (Q,) int64)``.
     """
@@ -494,6 +495,12 @@ def radius_neighbours(
     gstart = np.zeros(1, np.int64)
     if len(sorted_keys):
         gstart = np.concatenate([[0], np.flatnonzero(np.diff(sorted_keys)) + 1, [len(sorted_keys)]]).astype(np.int64)
-    _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF, int(index_offset),
+    if np.ndim(index_offset) == 0:
+        query_ids = np.arange(nq, dtype=np.int64) + int(index_offset)
+    else:
+        query_ids = np.ascontiguousarray(index_offset, dtype=np.int64)
+        if query_ids.shape != (nq,):
+            raise ValueError(f"index_offset: {query_ids.shape} ids for {nq} queries")
+    _radius_search(points, queries, float(radius), int(max_nn), int(seed) & 0x7FFFFFFFFFFFFFFF, query_ids,
                    dims, keys, start, count, order, qcell, gstart, qorder, out_idx, out_cnt)
     return out_idx, out_cnt

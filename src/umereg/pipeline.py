@@ -184,8 +184,7 @@ class PreparedCloud:
         self.keypoint_rank = np.zeros(0, np.int64)  # position of each (valid) keypoint in the draw
         self.descriptors = np.zeros((0, features.shape[1], 4))
         self.projections = np.zeros((0, features.shape[1] * (features.shape[1] + 1) // 2), np.float32)
-        # PC-FCHT sides by (role, point count), built on first use; with selection.features
-        # "geometric", also the geometric features they correlate, under ("features", 0)
+        # PC-FCHT sides by (role, point count), built on first use
         self._selection: dict[tuple[str, int], Any] = {}
         self._lock = threading.RLock()
 
@@ -268,19 +267,17 @@ class PreparedCloud:
                 side = self._selection[(role, n)] = prepare(self.points, self.selection_features(), cfg, rng)
             return side
 
-    def selection_features(self) -> np.ndarray:
-        """The features the PC-FCHT scorer correlates (``selection.features``): the coloring's,
-        or the geometric coloring's of the same SEM points (computed on first use, shared
-        with every with_keypoints view)."""
+    def selection_features(self):
+        """The features the PC-FCHT scorer correlates (``selection.features``): the coloring's
+        (an (N, M) array), or the geometric coloring's of the same SEM points - a function of
+        point indices that computes only those rows (a side uses at most selection.n_points
+        of the cloud's points; its time counts in the selection stage of the pair that builds
+        the side first)."""
         cfg = self.config
         if cfg.selection.features == "coloring" or self.coloring == GeometricColoring.name:
             return self.features
-        with self._lock:
-            feats = self._selection.get(("features", 0))
-            if feats is None:  # (its time counts in the selection stage of the pair that asks first)
-                feats = GeometricColoring(cfg.coloring.geometric_scales, seed=cfg.seed)(self.points)
-                self._selection[("features", 0)] = feats
-            return feats
+        geometric = GeometricColoring(cfg.coloring.geometric_scales, seed=cfg.seed)
+        return lambda idx: geometric(self.points, at=idx)
 
 
 # stream tags of the per-cloud and per-pair random generators (all derived from config.seed)

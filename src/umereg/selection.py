@@ -161,22 +161,29 @@ def _cut(points: np.ndarray, voxel: float, n_points: int, rng: np.random.Generat
     return pts, idx
 
 
-def prepare_selection_source(points: np.ndarray, features: np.ndarray, config: SelectionConfig,
+def _features_at(features, idx: np.ndarray) -> np.ndarray:
+    """Rows ``idx`` of the (N, M) ``features``, or ``features(idx)`` when it computes them."""
+    return np.asarray(features(idx) if callable(features) else features[idx], dtype=np.float64)
+
+
+def prepare_selection_source(points: np.ndarray, features, config: SelectionConfig,
                              rng: np.random.Generator) -> SelectionSource:
+    """The source side on at most ``n_points`` points. ``features``: (N, M) per point, or a
+    function of point indices that computes only the rows asked for."""
     src, si = _cut(points, config.source_voxel, config.n_points, rng)
-    fs = np.asarray(features[si], dtype=np.float64)
+    fs = _features_at(features, si)
     ws = local_variation_weights(src, fs, config.variation_k)
     return SelectionSource(src, fs, ws, rng.permutation(len(src)))
 
 
-def prepare_selection_target(points: np.ndarray, features: np.ndarray, config: SelectionConfig,
+def prepare_selection_target(points: np.ndarray, features, config: SelectionConfig,
                              rng: np.random.Generator) -> SelectionTarget:
     """Target points, weights, kd-tree and the kernel field F on the cells within one cell
     of a target point (cell = field_cell): F(c) = sum over the k-NN q of the cell centre
     of kappa(||c - q||) f~(q). Elsewhere F is taken as 0: a point that far from the target
     surface contributes little and only noise."""
     tgt, ti = _cut(points, config.target_voxel, config.n_points, rng)
-    ft = np.asarray(features[ti], dtype=np.float64)
+    ft = _features_at(features, ti)
     wt = local_variation_weights(tgt, ft, config.variation_k)
     tree = KDTree(tgt)
     g = config.field_cell

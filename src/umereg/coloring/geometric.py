@@ -64,18 +64,26 @@ def _covariances(points, idx, cnt, cov):
         cov[i, 2, 2] = szz / n
 
 
-def shape_features(points: np.ndarray, radius: float, max_nn: int = 64, seed: int = 0) -> np.ndarray:
+def shape_features(points: np.ndarray, radius: float, max_nn: int = 64, seed: int = 0,
+                   at: np.ndarray | None = None) -> np.ndarray:
     """The 8 eigenvalue features of each point's ``radius``-neighbourhood, (N, 8) float64.
 
     The neighbourhood is taken from the cloud voxelised at radius / 6 (about 100 support
     points per full disc): the covariance of a ball barely changes, the search gets ~4x
-    cheaper at the largest scales.
+    cheaper at the largest scales. ``at`` (point indices): only those points' rows, the
+    same values as those rows of the whole cloud's.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     support, _ = voxel_downsample(points, radius / 6.0)
     support = np.ascontiguousarray(support)
-    idx, cnt = radius_neighbours(support, points, radius, max_nn, seed)
-    cov = np.zeros((len(points), 3, 3))
+    if at is None:
+        queries = points
+        idx, cnt = radius_neighbours(support, queries, radius, max_nn, seed)
+    else:
+        at = np.asarray(at, dtype=np.int64)
+        queries = points[at]
+        idx, cnt = radius_neighbours(support, queries, radius, max_nn, seed, index_offset=at)
+    cov = np.zeros((len(queries), 3, 3))
     _covariances(support, idx, cnt, cov)
     lam = np.linalg.eigvalsh(cov)[:, ::-1].clip(min=0.0)  # l1 >= l2 >= l3
     l1, l2, l3 = lam[:, 0], lam[:, 1], lam[:, 2]
@@ -116,9 +124,10 @@ class GeometricColoring:
         self.seed = seed
         self.dim = N_PER_SCALE * len(self.scales)
 
-    def __call__(self, points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
+    def __call__(self, points: np.ndarray, origin: np.ndarray | None = None, at: np.ndarray | None = None) -> np.ndarray:
+        """Features of every point, or of the points indexed by ``at`` only (the same rows)."""
         feats = np.concatenate(
-            [shape_features(points, r, self.max_nn, self.seed + i) for i, r in enumerate(self.scales)], axis=1
+            [shape_features(points, r, self.max_nn, self.seed + i, at) for i, r in enumerate(self.scales)], axis=1
         )
         norm = np.linalg.norm(feats, axis=1, keepdims=True)
         feats = np.where(norm > 0, feats / np.where(norm > 0, norm, 1.0), 1.0 / np.sqrt(self.dim))
