@@ -57,6 +57,11 @@ def test_register_readable_summary(ply_pair):
     r = run_cli("register", src, tgt, "--coloring", "geometric", "--seed", "1", *FAST)
     assert r.returncode == 0, r.stderr
     assert "T_target_source" in r.stdout and "confidence" in r.stdout
+    # p_correct is explained with the criterion of the preset's trust coefficients
+    from umereg.trust import criterion
+
+    assert f"probability the answer is {criterion('outdoor')})" in " ".join(r.stdout.split())
+    assert "RMSE" in criterion("indoor") and "0.2 m" in criterion("indoor")
 
 
 def _write(path, content: bytes):

@@ -66,6 +66,24 @@ def test_default_coloring_is_the_shipped_network_for_outdoor_and_indoor():
     assert isinstance(fallback, GeometricColoring)
 
 
+def test_learned_weights_with_other_settings_than_trained_warn():
+    import warnings
+
+    from umereg.coloring.factory import packaged_weights
+    from umereg.config import preset
+    from umereg.pipeline import Registrar, WeightsSettingsWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", WeightsSettingsWarning)
+        Registrar(preset("indoor"))  # the shipped pairs agree: no warning
+        Registrar(preset("outdoor"))
+    indoor = str(packaged_weights("indoor"))
+    with pytest.warns(WeightsSettingsWarning, match=r"SEM voxel .* 0.3 m, the weights were trained with 0.025 m"):
+        Registrar(preset("outdoor").with_overrides(**{"coloring.kind": "learned", "coloring.weights": indoor}))
+    with pytest.warns(WeightsSettingsWarning, match=r"descriptor radius .* 0.417 m, .* 0.3 m"):
+        Registrar(preset("indoor").with_overrides(**{"descriptor.radius": 0.417}))
+
+
 def test_far_from_origin_coordinates_keep_precision():
     """UTM-like offsets (10^6 m) give the same answer as the same clouds near the origin."""
     src, tgt, T_gt, coloring = _scan_pair(100.0, seed=5)

@@ -284,6 +284,10 @@ class PreparedCloud:
 _KEYPOINTS, _SEL_SOURCE, _SEL_TARGET, _MATCHING = 0xC0DE, 0x5E15, 0x5E17, 0x3A7C
 
 
+class WeightsSettingsWarning(UserWarning):
+    """A learned coloring runs with another SEM voxel or descriptor radius than its training's."""
+
+
 class Registrar:
     """UMERegRobust registration with a fixed config and coloring.
 
@@ -314,6 +318,13 @@ class Registrar:
         self.colorings = tuple(coloring) if isinstance(coloring, (tuple, list)) else (coloring, coloring)
         if len(self.colorings) != 2:
             raise InputError("coloring must be one Coloring or a (source, target) pair")
+        for col in {id(c): c for c in self.colorings}.values():
+            check = getattr(col, "mismatches", None)
+            lines = check(config.sem.voxel_size, config.descriptor.radius) if callable(check) else []
+            if lines:
+                warnings.warn(WeightsSettingsWarning(
+                    f"learned coloring used with other settings than it was trained with (preset "
+                    f"{config.preset!r}): " + "; ".join(lines) + " - expect fewer registered pairs"), stacklevel=2)
 
     # ------------------------------------------------------------------ one cloud
     def prepare(self, cloud: Any, name: str = "cloud", role: str = "source", progress=None) -> PreparedCloud:

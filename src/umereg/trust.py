@@ -4,7 +4,8 @@
     p, verdict = assess(result.info["signals"], result.info["passes"], config)
 
 ``p`` (``RegistrationResult.p_correct``) is a calibrated estimate of
-P(RRE <= 1.5 deg and RTE <= 0.6 m | the pipeline's signals): a logistic regression on a
+P(RRE <= 1.5 deg and RTE <= 0.6 m | the pipeline's signals) (``indoor``: P(RMSE < 0.2 m),
+``criterion``): a logistic regression on a
 few scale-free transforms of ``info["signals"]`` (``umereg.pipeline._signals``), fitted
 on registrations of simulated training-world pairs *and of pairs that do not overlap at
 all* (their answer is wrong whatever comes back), by ``python -m umereg.training.trust_fit``.
@@ -288,6 +289,16 @@ class TrustModel:
         if p < self.fail:
             return "fail"
         return "uncertain"
+
+
+# what p_correct is the probability of, per preset (the label its coefficients were fitted on)
+CRITERIA = {"outdoor": "within 1.5 deg / 0.6 m",
+            "indoor": "RMSE of the source points under it < 0.2 m, 3DMatch's criterion"}
+
+
+def criterion(preset: str) -> str:
+    """The event ``p_correct`` estimates the probability of, for ``preset``, in words."""
+    return CRITERIA.get(preset, CRITERIA["outdoor"])
 
 
 def model_path(preset: str = "outdoor") -> Path:

@@ -104,8 +104,10 @@ def register_command(
     stages = ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items() if k not in ("total",))
     out.print(f"[dim]stages (s): {stages}[/]", highlight=False)
     p_text = "n/a" if result.p_correct != result.p_correct else f"{result.p_correct:.3f}"
-    out.print(f"p_correct {p_text} (probability the answer is within 1.5 deg / 0.6 m), verdict [bold]{result.verdict}[/]",
-              highlight=False)
+    from umereg.trust import criterion
+
+    out.print(f"p_correct {p_text} (probability the answer is {criterion(cfg.preset)}), verdict "
+              f"[bold]{result.verdict}[/]", highlight=False)
     if result.verdict == "fail":
         out.print("[yellow]verdict fail: the evidence says this answer is most likely wrong[/]")
     elif result.verdict == "uncertain":

@@ -32,6 +32,18 @@ class LearnedColoring:
         self.voxel_size = float(meta.get("voxel_size", 0.3))
         self.dim = int(meta.get("out_dim", 32))
 
+    def mismatches(self, rho: float, descriptor_radius: float) -> list[str]:
+        """Where a pipeline's settings differ from those the weights were trained with (their
+        meta's ``voxel_size`` against the SEM voxel ``rho``, ``descriptor_radius`` against the
+        UME radius): one line each, empty when they agree within 1 % or the meta is silent."""
+        out = []
+        for what, trained, used in (("SEM voxel (sem.voxel_size)", self.meta.get("voxel_size"), rho),
+                                    ("descriptor radius (descriptor.radius)", self.meta.get("descriptor_radius"),
+                                     descriptor_radius)):
+            if trained is not None and abs(float(used) - float(trained)) > 0.01 * float(trained):
+                out.append(f"{what} is {used:g} m, the weights were trained with {float(trained):g} m")
+        return out
+
     @staticmethod
     def resolve_engine(engine: str, device: str) -> str:
         if engine not in ("auto", "numba", "torch"):
