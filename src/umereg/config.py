@@ -327,7 +327,7 @@ def preset(name: str) -> RegistrationConfig:
                "refinement.method": "gicp", "verification.without_sensors": True,
                # the shipped indoor network (weights/indoor.pt) is trained with the paper's indoor R = 0.3 m,
                # and its hypotheses are selected best by the geometric features of the same points: 97 / 107
-               # and 10 / 37 held-out pairs against its own features' 91 and 3 (docs/model_card_indoor.md)
+               # and 10 / 37 held-out pairs (step 10 700 by its own features: 91 and 3; docs/model_card_indoor.md)
                "descriptor.radius": 0.3, "selection.features": "geometric"},
         )
     if name == "object":

@@ -76,13 +76,10 @@ def shape_features(points: np.ndarray, radius: float, max_nn: int = 64, seed: in
     points = np.ascontiguousarray(points, dtype=np.float64)
     support, _ = voxel_downsample(points, radius / 6.0)
     support = np.ascontiguousarray(support)
-    if at is None:
-        queries = points
-        idx, cnt = radius_neighbours(support, queries, radius, max_nn, seed)
-    else:
-        at = np.asarray(at, dtype=np.int64)
-        queries = points[at]
-        idx, cnt = radius_neighbours(support, queries, radius, max_nn, seed, index_offset=at)
+    # rows of ``at`` searched alone draw the capped subsets the whole cloud's search draws
+    queries = points if at is None else points[np.asarray(at, dtype=np.int64)]
+    ids = 0 if at is None else np.asarray(at, dtype=np.int64)
+    idx, cnt = radius_neighbours(support, queries, radius, max_nn, seed, index_offset=ids)
     cov = np.zeros((len(queries), 3, 3))
     _covariances(support, idx, cnt, cov)
     lam = np.linalg.eigvalsh(cov)[:, ::-1].clip(min=0.0)  # l1 >= l2 >= l3
